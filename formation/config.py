@@ -1,0 +1,335 @@
+"""Plain configuration dataclasses for the simulator, reward, heuristic, APF and evaluation.
+
+These are the single source of every default (SPEC sections 1-7, 9, 10). ``formation`` never imports
+Hydra: the runners register these same dataclasses as structured-config schemas and convert the composed
+config back into them with ``OmegaConf.to_object``. ``validate_*`` functions reject impossible values with a
+:class:`ConfigError` that names the offending key, before any work starts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+PATTERNS = ("grid3x3_yz", "grid3x3_xy", "v", "line")
+ACTION_LIMITS = ("box", "ball")
+HEURISTIC_SCHEDULES = ("constant", "linear_decay", "off")
+APF_OUTPUTS = ("scale", "clip")
+SPLITS = ("train", "eval")
+
+
+class ConfigError(ValueError):
+    """An impossible configuration value. ``key`` is the dotted config path, e.g. ``env.num_uavs``."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"{key}: {message}")
+        self.key = key
+
+
+@dataclass
+class EnvConfig:
+    """The world, the formation, the episode (SPEC 1-4, 7)."""
+
+    num_uavs: int = 9
+    """Number of UAVs (paper: 9)."""
+    num_trees: int = 40
+    """Trees per forest (paper: 40)."""
+    tree_radius: float = 0.2
+    """Tree cylinder radius, m (paper)."""
+    tree_height: float = 8.0
+    """Tree height, m (ours: taller than the flight band)."""
+    uav_radius: float = 0.1
+    """UAV sphere radius, m (paper)."""
+    forest_x: tuple[float, float] = (0.5, 6.5)
+    """Forest box along x, m (ours)."""
+    forest_y: tuple[float, float] = (-4.0, 4.0)
+    """Forest box along y, m (ours)."""
+    tree_clearance_margin: float = 0.15
+    """Extra horizontal gap, m, between a tree surface and any UAV start or target sphere (ours)."""
+    min_tree_gap: float = 0.0
+    """Minimum axis-to-axis distance between trees, m; 0 disables the rule (ours)."""
+    start_center: tuple[float, float, float] = (0.0, 0.0, 2.5)
+    """Formation centre at the start, m (ours)."""
+    target_dx: tuple[float, float] = (5.0, 6.0)
+    """Centre target minus start along x, uniform range, m (paper)."""
+    target_dy: tuple[float, float] = (-2.0, 2.0)
+    """Centre target minus start along y, uniform range, m (paper)."""
+    target_dz: tuple[float, float] = (-2.0, 2.0)
+    """Centre target minus start along z, uniform range, m (paper)."""
+    min_target_z: float = 0.5
+    """Lowest UAV target height, m; the centre target is raised until it holds (ours)."""
+    pattern: str = "grid3x3_yz"
+    """Formation pattern: grid3x3_yz, grid3x3_xy, v or line (ours: 3x3 wall facing the flight)."""
+    spacing: float = 0.6
+    """Distance between neighbouring formation slots, m (ours)."""
+    dt: float = 0.1
+    """Time step, s (paper)."""
+    max_speed: float = 0.4
+    """Action bound, m/s, per axis for ``box`` or on the norm for ``ball`` (paper: 0.4)."""
+    action_limit: str = "box"
+    """``box`` clips each axis (paper's Table 1), ``ball`` clips the norm (paper's text)."""
+    leader_speed: float = 0.4
+    """Virtual leader speed, m/s (paper)."""
+    reach_radius: float = 0.2
+    """A UAV has arrived when its centre is this close to its target, m (ours)."""
+    max_steps: int = 500
+    """Episode length limit, steps (paper)."""
+    path_samples: int = 5
+    """Sample points along each step's straight path for clearances and collisions (paper: n = 5)."""
+    sense_radius: float = 1.5
+    """Horizontal sensing radius for trees (observation, APF), m (paper)."""
+    obs_trees: int = 6
+    """Tree slots in the observation (paper: k = 6)."""
+    normalize_dir: bool = False
+    """Normalise the observation's direction-to-target to unit length (ours; paper: off)."""
+    ground_collision: bool = True
+    """Flying below z = uav_radius is a collision (ours: the paper has no ground plane)."""
+
+
+@dataclass
+class RewardConfig:
+    """Reward weights (SPEC 5) and the training-episode options of SPEC 7 that are ours."""
+
+    near_band: float = 0.35
+    """Clearance, m, at or below which the -10 band starts (paper)."""
+    danger_band: float = 0.22
+    """Clearance, m, below which the -50 band starts (paper)."""
+    near_penalty: float = -10.0
+    """Penalty per sample point inside the near band (paper)."""
+    danger_penalty: float = -50.0
+    """Penalty per sample point inside the danger band (paper)."""
+    uav_penalties: bool = True
+    """Apply the same banded penalty to UAV clearance (paper: "similarly")."""
+    alpha: float = 0.1
+    """Path-cost weight alpha, per m/s of executed action (paper)."""
+    beta: float = 0.05
+    """Formation-keeping weight beta, m (paper)."""
+    formation_eps: float = 0.01
+    """The 0.01 m in R_fc's denominator (paper)."""
+    velocity_bonus: float = 1.5
+    """R_vs, given when |v - v_leader| is below velocity_tolerance (paper)."""
+    velocity_tolerance: float = 0.05
+    """m/s (paper)."""
+    obstacle_scale: float = 1.0
+    """Multiplier on R_obs (ours; paper: 1)."""
+    collision_penalty: float = 0.0
+    """Extra reward on the learner's collision step (ours; paper: 0)."""
+    progress_weight: float = 0.0
+    """Weight of a progress term: reduction of distance to target per step, per m (ours; paper: 0)."""
+    arrival_bonus: float = 0.0
+    """Reward on a successful episode end (ours; paper: 0)."""
+    collision_ends_episode: bool = True
+    """A learner collision ends its training episode (ours: the paper does not say)."""
+
+
+@dataclass
+class HeuristicConfig:
+    """Heuristic velocity added to the learner's action in training only (SPEC 6)."""
+
+    lam: float = 0.05
+    """lambda, m/s (paper: 0.05)."""
+    schedule: str = "constant"
+    """constant, linear_decay (to 0 over a stage) or off."""
+    eps: float = 1e-6
+    """Guard on the Frobenius-norm denominator, m."""
+
+
+@dataclass
+class APFConfig:
+    """Artificial potential field baseline (SPEC 9). Defaults are the tuned gains (README, "APF")."""
+
+    k_slot: float = 0.8
+    """Attraction to the formation slot p_des, 1/s."""
+    k_target: float = 0.3
+    """Attraction toward the own target, m/s (unit vector beyond 1 m)."""
+    k_tree: float = 0.05
+    """Tree repulsion gain, m^3/s."""
+    tree_influence: float = 0.6
+    """Tree clearance below which repulsion acts, m (<= sense radius)."""
+    k_uav: float = 0.03
+    """UAV repulsion gain, m^3/s."""
+    uav_influence: float = 0.4
+    """UAV clearance below which repulsion acts, m (<= sense radius)."""
+    escape: bool = True
+    """Bug-style wall-following escape from local minima (SPEC 13)."""
+    escape_window: int = 20
+    """Steps over which progress is measured."""
+    escape_progress: float = 0.19
+    """Progress toward the target, m, under which (over the window) the escape triggers."""
+    escape_min_distance: float = 0.3
+    """No escape when this close to the target, m."""
+    escape_steps: int = 100
+    """Longest escape, steps."""
+    escape_gap: float = 0.35
+    """Clearance the wall-following keeps from the followed tree, m."""
+    output: str = "scale"
+    """``scale``: shrink the vector so its largest axis fits the bound; ``clip``: clip each axis."""
+
+
+@dataclass
+class EvalConfig:
+    """Evaluation protocol (SPEC 10)."""
+
+    episodes: int = 1000
+    """Episodes to run (ours; paper: 50)."""
+    seed: int = 0
+    """Evaluation seed; the forests of episode k depend on (split, seed, k) only."""
+    split: str = "eval"
+    """``eval`` for reported figures, ``train`` for tuning; the two never share an episode."""
+    batch_size: int = 1000
+    """Episodes simulated at once."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+@dataclass
+class SimConfig:
+    """Where and how the simulator runs."""
+
+    device: str = "cpu"
+    """torch device for every tensor."""
+    compile: str = "auto"
+    """``auto`` (compile when torch.compile works), ``on`` or ``off`` (eager)."""
+    threads: int = 0
+    """torch intra-op threads; 0 keeps torch's default."""
+
+
+@dataclass
+class Config:
+    """Everything the simulator and an evaluation need, grouped as in ``conf/``."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
+    apf: APFConfig = field(default_factory=APFConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+def _positive(key: str, value: float) -> None:
+    if not value > 0 or not math.isfinite(value):
+        raise ConfigError(key, f"must be a positive number, got {value}")
+
+
+def _non_negative(key: str, value: float) -> None:
+    if not value >= 0 or not math.isfinite(value):
+        raise ConfigError(key, f"must be zero or positive, got {value}")
+
+
+def _range(key: str, pair: tuple[float, float], strict: bool = False) -> None:
+    lo, hi = pair
+    if not (lo < hi if strict else lo <= hi):
+        raise ConfigError(key, f"must be [low, high] with low {'<' if strict else '<='} high, got {list(pair)}")
+
+
+def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(key, f"unknown value {value!r}; choose one of {', '.join(choices)}")
+
+
+def validate_env(env: EnvConfig, prefix: str = "env") -> None:
+    """Raise :class:`ConfigError` on the first impossible value of ``env``."""
+    if env.num_uavs < 1:
+        raise ConfigError(f"{prefix}.num_uavs", f"must be at least 1, got {env.num_uavs}")
+    if env.num_trees < 0:
+        raise ConfigError(f"{prefix}.num_trees", f"must be zero or positive, got {env.num_trees}")
+    for key in ("tree_radius", "tree_height", "uav_radius", "dt", "max_speed", "leader_speed", "reach_radius",
+                "sense_radius", "spacing"):
+        _positive(f"{prefix}.{key}", getattr(env, key))
+    for key in ("tree_clearance_margin", "min_tree_gap"):
+        _non_negative(f"{prefix}.{key}", getattr(env, key))
+    if env.max_steps < 1:
+        raise ConfigError(f"{prefix}.max_steps", f"must be at least 1, got {env.max_steps}")
+    if env.path_samples < 1:
+        raise ConfigError(f"{prefix}.path_samples", f"must be at least 1, got {env.path_samples}")
+    if env.obs_trees < 0:
+        raise ConfigError(f"{prefix}.obs_trees", f"must be zero or positive, got {env.obs_trees}")
+    _range(f"{prefix}.forest_x", env.forest_x, strict=True)
+    _range(f"{prefix}.forest_y", env.forest_y, strict=True)
+    for key in ("target_dx", "target_dy", "target_dz"):
+        _range(f"{prefix}.{key}", getattr(env, key))
+    _choice(f"{prefix}.pattern", env.pattern, PATTERNS)
+    _choice(f"{prefix}.action_limit", env.action_limit, ACTION_LIMITS)
+    min_spacing = 2 * env.uav_radius + 0.2
+    if env.num_uavs > 1 and env.spacing < min_spacing - 1e-9:
+        raise ConfigError(f"{prefix}.spacing", f"must be at least 2 * uav_radius + 0.2 = {min_spacing:g} m, "
+                                               f"got {env.spacing}")
+    _check_tree_capacity(env, prefix)
+
+
+def _check_tree_capacity(env: EnvConfig, prefix: str) -> None:
+    """Reject forests the rejection rules cannot place (random sequential packing jams near 54.7%)."""
+    if env.min_tree_gap <= 0 or env.num_trees == 0:
+        return
+    width = env.forest_x[1] - env.forest_x[0] + env.min_tree_gap
+    height = env.forest_y[1] - env.forest_y[0] + env.min_tree_gap
+    coverage = env.num_trees * math.pi * (env.min_tree_gap / 2) ** 2 / (width * height)
+    if coverage > 0.5:
+        raise ConfigError(f"{prefix}.num_trees", f"{env.num_trees} trees {env.min_tree_gap} m apart cannot be placed "
+                                                 f"in the {width:g} x {height:g} m forest box "
+                                                 f"(coverage {coverage:.2f} > 0.5)")
+
+
+def validate_reward(reward: RewardConfig, prefix: str = "reward") -> None:
+    _non_negative(f"{prefix}.danger_band", reward.danger_band)
+    if reward.near_band < reward.danger_band:
+        raise ConfigError(f"{prefix}.near_band", f"must be at least danger_band ({reward.danger_band}), "
+                                                 f"got {reward.near_band}")
+    _positive(f"{prefix}.formation_eps", reward.formation_eps)
+    _non_negative(f"{prefix}.velocity_tolerance", reward.velocity_tolerance)
+    for key in ("alpha", "beta", "obstacle_scale", "progress_weight"):
+        _non_negative(f"{prefix}.{key}", getattr(reward, key))
+
+
+def validate_heuristic(heuristic: HeuristicConfig, prefix: str = "heuristic") -> None:
+    _non_negative(f"{prefix}.lam", heuristic.lam)
+    _positive(f"{prefix}.eps", heuristic.eps)
+    _choice(f"{prefix}.schedule", heuristic.schedule, HEURISTIC_SCHEDULES)
+
+
+def validate_apf(apf: APFConfig, env: EnvConfig, prefix: str = "apf") -> None:
+    for key in ("k_slot", "k_target", "k_tree", "k_uav", "escape_progress", "escape_min_distance", "escape_gap"):
+        _non_negative(f"{prefix}.{key}", getattr(apf, key))
+    for key in ("tree_influence", "uav_influence"):
+        value = getattr(apf, key)
+        _positive(f"{prefix}.{key}", value)
+        if value > env.sense_radius:
+            raise ConfigError(f"{prefix}.{key}", f"must not exceed env.sense_radius ({env.sense_radius}), got {value}")
+    for key in ("escape_window", "escape_steps"):
+        if getattr(apf, key) < 1:
+            raise ConfigError(f"{prefix}.{key}", f"must be at least 1, got {getattr(apf, key)}")
+    _choice(f"{prefix}.output", apf.output, APF_OUTPUTS)
+
+
+def validate_eval(ev: EvalConfig, prefix: str = "eval") -> None:
+    if ev.episodes < 1:
+        raise ConfigError(f"{prefix}.episodes", f"must be at least 1, got {ev.episodes}")
+    if ev.batch_size < 1:
+        raise ConfigError(f"{prefix}.batch_size", f"must be at least 1, got {ev.batch_size}")
+    if ev.seed < 0:
+        raise ConfigError(f"{prefix}.seed", f"must be zero or positive, got {ev.seed}")
+    _choice(f"{prefix}.split", ev.split, SPLITS)
+
+
+def validate_sim(sim: SimConfig, prefix: str = "sim") -> None:
+    _choice(f"{prefix}.compile", sim.compile, ("auto", "on", "off"))
+    if sim.threads < 0:
+        raise ConfigError(f"{prefix}.threads", f"must be zero or positive, got {sim.threads}")
+    import torch
+
+    try:
+        device = torch.device(sim.device)
+    except RuntimeError as err:
+        raise ConfigError(f"{prefix}.device", f"not a torch device: {sim.device!r}") from err
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{prefix}.device", f"{sim.device!r} requested but CUDA is not available")
+
+
+def validate(cfg: Config) -> None:
+    """Validate every group of ``cfg``; raises :class:`ConfigError` naming the first bad key."""
+    validate_env(cfg.env)
+    validate_reward(cfg.reward)
+    validate_heuristic(cfg.heuristic)
+    validate_apf(cfg.apf, cfg.env)
+    validate_eval(cfg.eval)
+    validate_sim(cfg.sim)

@@ -1,0 +1,96 @@
+"""Episode layouts: forest, starts, targets and the virtual leader's line (SPEC 1), sampled in batch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from formation import rng
+from formation.config import EnvConfig
+
+_TARGET_DRAWS = 0
+_TREE_DRAWS = 16
+MAX_ROUNDS = 400
+
+
+class ForestError(RuntimeError):
+    """The rejection rules could not place every tree."""
+
+
+@dataclass
+class Layout:
+    """What one reset samples, for E envs."""
+
+    trees: torch.Tensor
+    """Tree axis positions (x, y), m. Shape: (E, num_trees, 2)."""
+    starts: torch.Tensor
+    """UAV start positions, m. Shape: (E, num_uavs, 3)."""
+    targets: torch.Tensor
+    """UAV target positions, m. Shape: (E, num_uavs, 3)."""
+    leader_start: torch.Tensor
+    """Virtual leader start (the start centre), m. Shape: (E, 3)."""
+    leader_target: torch.Tensor
+    """Virtual leader target (the centre target), m. Shape: (E, 3)."""
+
+
+def sample_targets(keys: torch.Tensor, offsets: torch.Tensor, env: EnvConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Centre start and centre target per env, shape (E, 3) each; the target raised so no UAV target is low."""
+    start = torch.tensor(env.start_center, dtype=torch.float32, device=keys.device).expand(len(keys), 3)
+    u = rng.uniform(keys, 3, _TARGET_DRAWS)
+    lows = torch.tensor([env.target_dx[0], env.target_dy[0], env.target_dz[0]], device=keys.device)
+    highs = torch.tensor([env.target_dx[1], env.target_dy[1], env.target_dz[1]], device=keys.device)
+    target = start + lows + (highs - lows) * u
+    lowest = target[:, 2] + offsets[:, 2].min()
+    target[:, 2] += (env.min_target_z - lowest).clamp(min=0.0)
+    return start.clone(), target
+
+
+def _exclusion_ok(candidates: torch.Tensor, anchors: torch.Tensor, min_dist: float) -> torch.Tensor:
+    """(E, T) mask: candidate tree axes at least ``min_dist`` (horizontal) from every anchor (E, A, 3)."""
+    diff = candidates.unsqueeze(2) - anchors[:, None, :, :2]
+    return (diff.square().sum(-1) >= min_dist**2).all(-1)
+
+
+def sample_trees(keys: torch.Tensor, anchors: torch.Tensor, env: EnvConfig) -> torch.Tensor:
+    """Tree axes (E, num_trees, 2) by rejection: away from every anchor (starts and targets) and each other.
+
+    Each unplaced slot draws a fresh candidate per round from its own episode key, so the forest of an
+    episode does not depend on the other episodes in the batch.
+    """
+    num_envs, num_trees = len(keys), env.num_trees
+    trees = torch.zeros(num_envs, num_trees, 2, device=keys.device)
+    placed = torch.zeros(num_envs, num_trees, dtype=torch.bool, device=keys.device)
+    if num_trees == 0:
+        return trees
+    exclusion = env.tree_radius + env.uav_radius + env.tree_clearance_margin
+    lower = torch.triu(torch.ones(num_trees, num_trees, dtype=torch.bool, device=keys.device), 1).T
+    for round_index in range(MAX_ROUNDS):
+        u = rng.uniform(keys, 2 * num_trees, _TREE_DRAWS + round_index * 2 * num_trees).view(num_envs, num_trees, 2)
+        candidates = torch.stack(
+            (env.forest_x[0] + (env.forest_x[1] - env.forest_x[0]) * u[..., 0],
+             env.forest_y[0] + (env.forest_y[1] - env.forest_y[0]) * u[..., 1]), dim=-1)
+        candidates = torch.where(placed.unsqueeze(-1), trees, candidates)
+        ok = placed | _exclusion_ok(candidates, anchors, exclusion)
+        if env.min_tree_gap > 0:
+            close = torch.cdist(candidates, candidates) < env.min_tree_gap
+            # a pending candidate yields to every placed tree and to every lower-index pending candidate
+            blocking = (placed.unsqueeze(1) | (ok & ~placed).unsqueeze(1) & lower) & close
+            blocking &= ~torch.eye(num_trees, dtype=torch.bool, device=keys.device)
+            ok = placed | (ok & ~blocking.any(-1))
+        trees = torch.where(ok.unsqueeze(-1), candidates, trees)
+        placed = ok
+        if bool(placed.all()):
+            return trees
+    missing = int((~placed).sum())
+    raise ForestError(f"could not place {missing} of {num_envs * num_trees} trees in {MAX_ROUNDS} rounds: "
+                      "the forest box is too small for env.num_trees under the rejection rules")
+
+
+def sample_layout(keys: torch.Tensor, offsets: torch.Tensor, env: EnvConfig) -> Layout:
+    """Sample one episode layout per key. ``offsets``: formation offsets, shape (num_uavs, 3)."""
+    start, target = sample_targets(keys, offsets, env)
+    starts = start.unsqueeze(1) + offsets
+    targets = target.unsqueeze(1) + offsets
+    trees = sample_trees(keys, torch.cat((starts, targets), dim=1), env)
+    return Layout(trees=trees, starts=starts, targets=targets, leader_start=start, leader_target=target)

@@ -1,0 +1,27 @@
+"""The heuristic guidance velocity (SPEC 6), training only."""
+
+from __future__ import annotations
+
+import torch
+
+from formation.config import HeuristicConfig
+
+
+def heuristic_velocity(pos: torch.Tensor, targets: torch.Tensor, lam: float, eps: float = 1e-6) -> torch.Tensor:
+    """V_h^i = lambda (p_tar^i - p_cur^i) / ||P_tar - P_cur||_F, shape (E, N, 3) m/s.
+
+    The Frobenius norm runs over all UAVs of an env, so a UAV that lags behind the others gets a
+    stronger push; |V_h^i| <= lambda. ``eps`` guards the division when every UAV has arrived.
+    """
+    remaining = targets - pos
+    frobenius = remaining.square().sum(dim=(-2, -1), keepdim=True).sqrt()
+    return lam * remaining / frobenius.clamp(min=eps)
+
+
+def heuristic_scale(cfg: HeuristicConfig, progress: float) -> float:
+    """Multiplier on lambda at ``progress`` in [0, 1] of a stage: 1 (constant), 1 - progress, or 0 (off)."""
+    if cfg.schedule == "off":
+        return 0.0
+    if cfg.schedule == "linear_decay":
+        return max(0.0, 1.0 - progress)
+    return 1.0
