@@ -117,7 +117,8 @@ def step(pos: np.ndarray, actions: np.ndarray, targets: np.ndarray, trees: np.nd
         terms[i, 0] = reward.obstacle_scale * r_obs
         terms[i, 1] = -reward.alpha * np.linalg.norm(velocity[i])
         terms[i, 2] = reward.beta / (np.linalg.norm(new_pos[i] - desired) + reward.formation_eps)
-        terms[i, 3] = reward.velocity_bonus if np.linalg.norm(velocity[i] - leader_vel) < reward.velocity_tolerance else 0
+        synced = np.linalg.norm(velocity[i] - leader_vel) < reward.velocity_tolerance
+        terms[i, 3] = reward.velocity_bonus if synced else 0.0
     reached = np.linalg.norm(new_pos - targets, axis=1) < env.reach_radius
     return ReferenceStep(new_pos, velocity, tree_clear, uav_clear, cause, terms, reached, new_leader)
 

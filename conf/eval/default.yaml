@@ -1,0 +1,15 @@
+# Evaluation protocol (SPEC 10).
+defaults:
+  - eval_schema
+  - _self_
+
+# episodes to run, count (ours; paper: 50)
+episodes: 1000
+# evaluation seed; episode k's forest depends on (split, seed, k) only (ours)
+seed: 0
+# eval for reported figures | train for tuning; the two splits never share an episode (ours)
+split: eval
+# episodes simulated at once, count (ours)
+batch_size: 1000
+# show a progress bar, bool
+progress: true

@@ -1,0 +1,25 @@
+# Evaluation of one controller on a fixed list of episodes (SPEC 10).
+#   python runners/evaluate.py controller=apf eval.episodes=1000 eval.seed=S
+defaults:
+  - evaluate_schema
+  - env: default
+  - reward: paper
+  - heuristic: paper
+  - apf: tuned
+  - eval: default
+  - sim: cpu
+  - _self_
+
+# who flies every UAV: apf (the baseline), ppo (a trained run's policies, needs run=) or hover
+controller: apf
+# a finished training run dir whose policies controller=ppo flies (path)
+run: null
+
+hydra:
+  run:
+    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

@@ -1,0 +1,11 @@
+# The simulator on the first GPU.
+defaults:
+  - sim_schema
+  - _self_
+
+# torch device of every tensor
+device: cuda
+# torch.compile the step: auto | on | off
+compile: auto
+# torch intra-op threads, count; 0 keeps torch's default
+threads: 0

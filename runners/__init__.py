@@ -1,0 +1,1 @@
+"""Hydra entry points: evaluate.py (and, with training, run.py)."""
