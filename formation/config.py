@@ -161,7 +161,13 @@ class APFConfig:
     escape_steps: int = 100
     """Longest escape, steps."""
     escape_gap: float = 0.35
-    """Clearance the wall-following keeps from the followed tree, m."""
+    """Gap (UAV surface to tree surface) the boundary following keeps from the soft-nearest trees, m."""
+    escape_softness: float = 0.1
+    """Temperature of the soft minimum over tree gaps that defines the followed boundary, m."""
+    escape_gain: float = 2.0
+    """Radial gain holding the boundary following on its level set, 1/s."""
+    goal_taper: float = 0.5
+    """Tree repulsion is scaled by min(1, d_target / goal_taper)^2, m; 0 disables the taper."""
     output: str = "scale"
     """``scale``: shrink the vector so its largest axis fits the bound; ``clip``: clip each axis."""
 
@@ -258,9 +264,25 @@ def validate_env(env: EnvConfig, prefix: str = "env") -> None:
 
 
 def _check_tree_capacity(env: EnvConfig, prefix: str) -> None:
-    """Reject forests the rejection rules cannot place (random sequential packing jams near 54.7%)."""
-    if env.min_tree_gap <= 0 or env.num_trees == 0:
+    """Reject forests the rejection rules cannot place: a packing bound (random sequential packing jams
+    near 54.7% coverage), then a trial draw of a few forests."""
+    if env.num_trees == 0:
         return
+    if env.min_tree_gap > 0:
+        _check_packing(env, prefix)
+    import torch
+
+    from formation.forest import ForestError, sample_layout
+    from formation.patterns import formation_offsets
+
+    offsets = torch.as_tensor(formation_offsets(env.pattern, env.num_uavs, env.spacing), dtype=torch.float32)
+    try:
+        sample_layout(torch.arange(4), offsets, env)
+    except ForestError as err:
+        raise ConfigError(f"{prefix}.num_trees", str(err)) from err
+
+
+def _check_packing(env: EnvConfig, prefix: str) -> None:
     width = env.forest_x[1] - env.forest_x[0] + env.min_tree_gap
     height = env.forest_y[1] - env.forest_y[0] + env.min_tree_gap
     coverage = env.num_trees * math.pi * (env.min_tree_gap / 2) ** 2 / (width * height)
@@ -288,13 +310,15 @@ def validate_heuristic(heuristic: HeuristicConfig, prefix: str = "heuristic") ->
 
 
 def validate_apf(apf: APFConfig, env: EnvConfig, prefix: str = "apf") -> None:
-    for key in ("k_slot", "k_target", "k_tree", "k_uav", "escape_progress", "escape_min_distance", "escape_gap"):
+    for key in ("k_slot", "k_target", "k_tree", "k_uav", "escape_progress", "escape_min_distance", "escape_gap",
+                "escape_gain", "goal_taper"):
         _non_negative(f"{prefix}.{key}", getattr(apf, key))
     for key in ("tree_influence", "uav_influence"):
         value = getattr(apf, key)
         _positive(f"{prefix}.{key}", value)
         if value > env.sense_radius:
             raise ConfigError(f"{prefix}.{key}", f"must not exceed env.sense_radius ({env.sense_radius}), got {value}")
+    _positive(f"{prefix}.escape_softness", apf.escape_softness)
     for key in ("escape_window", "escape_steps"):
         if getattr(apf, key) < 1:
             raise ConfigError(f"{prefix}.{key}", f"must be at least 1, got {getattr(apf, key)}")

@@ -36,3 +36,14 @@ def velocity_sync(velocity: torch.Tensor, leader_velocity: torch.Tensor, bonus: 
                   ) -> torch.Tensor:
     """R_vs = bonus if |v - v_leader| < tolerance else 0."""
     return bonus * ((velocity - leader_velocity).norm(dim=-1) < tolerance).float()
+
+
+def shaping(cause: torch.Tensor, success: torch.Tensor, dist_before: torch.Tensor, dist_after: torch.Tensor,
+            collision_penalty: float, progress_weight: float, arrival_bonus: float) -> torch.Tensor:
+    """Our training-only additions to a learner's reward (all zero in the paper preset), shape (E,).
+
+    ``collision_penalty`` on a step where the learner collides (``cause`` != 0), ``progress_weight`` times
+    the reduction of its distance to its target (m), ``arrival_bonus`` on the step the episode succeeds.
+    """
+    return (collision_penalty * (cause != 0).float() + progress_weight * (dist_before - dist_after)
+            + arrival_bonus * success.float())

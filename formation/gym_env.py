@@ -1,0 +1,125 @@
+"""Gymnasium view of the task: one UAV learns, the others are flown by a controller (``formation/Forest-v0``)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from formation.apf import APF
+from formation.config import APFConfig, EnvConfig, HeuristicConfig, RewardConfig, validate_env
+from formation.controllers import Hover, Pilots
+from formation.heuristic import heuristic_velocity
+from formation.kernels import CAUSES
+from formation.patterns import centre_uav, formation_offsets
+from formation.rewards import TERMS, shaping
+from formation.sim import ForestSim
+
+
+def _as(cls, value):
+    if value is None:
+        return cls()
+    return value if isinstance(value, cls) else cls(**value)
+
+
+class ForestEnv(gym.Env):
+    """One UAV's view of one forest; the other UAVs are flown by ``teammates``.
+
+    ## Action Space
+    ``Box(-max_speed, max_speed, (3,), float32)``: the requested velocity ``[vx, vy, vz]`` in m/s, clipped
+    per axis (``action_limit=box``) or on its norm (``ball``); with a ``heuristic`` the guidance velocity
+    is added before clipping.
+
+    ## Observation Space
+    ``Box(-inf, inf, (33,), float32)`` (SPEC 3):
+
+    | index | content |
+    |---|---|
+    | 0-2 | target minus position, m |
+    | 3-8 | relative positions of the two nearest other UAVs, nearest first, m |
+    | 9-26 | vectors to the axes of up to 6 trees within 1.5 m, nearest first (zeros when absent), m |
+    | 27-29 | current velocity (last executed action), m/s |
+    | 30-32 | formation slot p_des minus position, m |
+
+    ## Rewards
+    ``R_obs + R_pc + R_fc + R_vs`` of the learning UAV (SPEC 5), plus the shaping options of
+    :class:`RewardConfig` that are ours (zero by default). ``info["terms"]`` has each term.
+
+    ## Starting State
+    The formation in its pattern around (0, 0, 2.5); a fresh forest of 40 trees and targets 5-6 m ahead,
+    drawn from (split, seed, episode): ``reset(seed=s)`` restarts the stream at episode 0 of seed s.
+
+    ## Episode End
+    Terminated on the learner's collision (if ``reward.collision_ends_episode``) or when every UAV is within
+    ``reach_radius`` of its target; truncated at ``max_steps`` (500).
+
+    ## Arguments
+    ``learner`` (UAV index, default the formation centre), ``env``, ``reward``, ``apf``, ``heuristic``
+    (dataclasses or dicts; ``heuristic=None`` adds no guidance), ``teammates`` (``apf`` or ``hover``),
+    ``split`` (``train`` or ``eval``), ``device``.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, learner: int | None = None, env: EnvConfig | dict | None = None,
+                 reward: RewardConfig | dict | None = None, apf: APFConfig | dict | None = None,
+                 heuristic: HeuristicConfig | dict | None = None, teammates: str = "apf", split: str = "train",
+                 device: str = "cpu"):
+        self.env_cfg, self.reward_cfg = _as(EnvConfig, env), _as(RewardConfig, reward)
+        self.apf_cfg = _as(APFConfig, apf)
+        self.heuristic_cfg = None if heuristic is None else _as(HeuristicConfig, heuristic)
+        validate_env(self.env_cfg)
+        offsets = formation_offsets(self.env_cfg.pattern, self.env_cfg.num_uavs, self.env_cfg.spacing)
+        self.learner = centre_uav(offsets) if learner is None else int(learner)
+        if not 0 <= self.learner < self.env_cfg.num_uavs:
+            raise ValueError(f"learner {self.learner} does not exist (num_uavs = {self.env_cfg.num_uavs})")
+        if teammates not in ("apf", "hover"):
+            raise ValueError(f"teammates must be 'apf' or 'hover', got {teammates!r}")
+        self.teammates = teammates
+        watched = torch.zeros(self.env_cfg.num_uavs, dtype=torch.bool)
+        watched[self.learner] = self.reward_cfg.collision_ends_episode
+        self.sim = ForestSim(self.env_cfg, self.reward_cfg, 1, device=device, split=split, watched=watched,
+                             auto_reset=False)
+        limit = np.float32(self.env_cfg.max_speed)
+        self.action_space = gym.spaces.Box(-limit, limit, (3,), np.float32)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.sim.obs_dim,), np.float32)
+        self._seed, self._episode = 0, 0
+        self.pilots = self._pilots()
+
+    def _pilots(self) -> Pilots:
+        sim = self.sim
+        mate = (APF(self.apf_cfg, self.env_cfg, 1, sim.num_uavs, sim.device) if self.teammates == "apf"
+                else Hover())
+        return Pilots(sim.num_uavs, mate).assign(self.learner, None)
+
+    def _obs(self) -> np.ndarray:
+        return self.sim.obs[0, self.learner].cpu().numpy().astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._seed, self._episode = int(seed), 0
+        self.sim.set_episode_stream(self._seed)
+        self.sim.reset(episodes=torch.tensor([self._episode]))
+        self._episode += 1
+        self.pilots = self._pilots()
+        return self._obs(), {"episode": self._episode - 1, "config": asdict(self.env_cfg)}
+
+    def step(self, action):
+        sim, i = self.sim, self.learner
+        request = torch.as_tensor(np.asarray(action, dtype=np.float32), device=sim.device).view(1, 1, 3)
+        if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
+            guide = heuristic_velocity(sim.state.pos, sim.state.targets, self.heuristic_cfg.lam, self.heuristic_cfg.eps)
+            request = request + guide[:, i: i + 1]
+        before = (sim.state.targets[0, i] - sim.state.pos[0, i]).norm()
+        result = sim.step(self.pilots.actions(sim, request))
+        after = (sim.state.targets[0, i] - sim.state.pos[0, i]).norm()
+        r = self.reward_cfg
+        extra = shaping(result.cause[0, i], result.success[0], before, after, r.collision_penalty,
+                        r.progress_weight, r.arrival_bonus)
+        reward = float(result.terms[0, i].sum() + extra)
+        info = {"terms": dict(zip(TERMS, result.terms[0, i].tolist(), strict=True)),
+                "cause": CAUSES[int(result.cause[0, i])], "success": bool(result.success[0])}
+        return self._obs(), reward, bool(result.terminated[0]), bool(result.timeout[0]), info

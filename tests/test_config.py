@@ -1,0 +1,97 @@
+"""Config composition, validation and the runners' one-line errors (exit code 2)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from formation.config import Config, ConfigError, EnvConfig, validate, validate_env
+from runners import common
+
+ROOT = Path(__file__).resolve().parent.parent
+common.register_configs()
+
+
+def run_evaluate(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "runners" / "evaluate.py"), *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=300)
+
+
+@pytest.mark.parametrize("group", sorted(p.name for p in (ROOT / "conf").iterdir() if p.is_dir()))
+def test_every_option_of_every_group_composes_and_validates(group):
+    for option in sorted((ROOT / "conf" / group).glob("*.yaml")):
+        cfg = common.compose("evaluate", [f"{group}={option.stem}"] + (["sim.device=cpu"] if group == "sim" else []))
+        common.check_config(cfg)
+
+
+def test_default_config_equals_the_dataclass_defaults():
+    """The YAML files restate the dataclass defaults (with their comments); they must not drift apart."""
+    composed = common.check_config(common.compose("evaluate", []))
+    defaults = Config()
+    for group in ("env", "reward", "heuristic", "apf", "eval"):
+        got, want = vars(getattr(composed, group)), vars(getattr(defaults, group))
+        assert {k: list(v) if isinstance(v, tuple) else v for k, v in want.items()} == got, group
+
+
+BAD_VALUES = [
+    ("env.num_uavs=0", "env.num_uavs"),
+    ("env.dt=-1", "env.dt"),
+    ("env.tree_radius=-0.2", "env.tree_radius"),
+    ("env.uav_radius=0", "env.uav_radius"),
+    ("env.reach_radius=0", "env.reach_radius"),
+    ("env.pattern=star", "env.pattern"),
+    ("env.max_steps=0", "env.max_steps"),
+    ("env.forest_x=[3,1]", "env.forest_x"),
+    ("env.spacing=0.1", "env.spacing"),
+    ("reward.near_band=0.1", "reward.near_band"),
+    ("apf.tree_influence=3.0", "apf.tree_influence"),
+    ("eval.episodes=0", "eval.episodes"),
+    ("eval.split=test", "eval.split"),
+    ("heuristic.schedule=sometimes", "heuristic.schedule"),
+    ("sim.compile=maybe", "sim.compile"),
+    ("controller=magic", "controller"),
+]
+
+
+@pytest.mark.parametrize(("override", "key"), BAD_VALUES)
+def test_impossible_values_stop_before_any_work(override, key, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        common.precheck("evaluate", [override])
+    assert exit_info.value.code == common.EXIT_BAD_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and key in err
+
+
+def test_too_many_trees_for_the_rejection_rules():
+    env = EnvConfig(num_trees=200, min_tree_gap=1.0)
+    with pytest.raises(ConfigError, match="env.num_trees"):
+        validate_env(env)
+    # the packing bound passes, but the start and target exclusion zones cover the whole box
+    boxed = EnvConfig(forest_x=(-0.3, 0.3), forest_y=(-0.3, 0.3), num_trees=1)
+    with pytest.raises(ConfigError, match="env.num_trees"):
+        validate_env(boxed)
+
+
+def test_validate_accepts_the_defaults():
+    validate(Config())
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["env.num_uav=3"], "env.num_uav: no such key (did you mean env.num_uavs?)"),
+    (["env.num_uavs=abc"], "env.num_uavs"),
+    (["env=forest9"], "env=forest9: no such option"),
+    (["env.num_uavs=0"], "env.num_uavs=0: must be at least 1"),
+    (["-m", "env.num_uavs=3,0"], "env.num_uavs=0"),
+    (["env.num_trees=200", "env.min_tree_gap=1.0"], "env.num_trees"),
+])
+def test_command_line_errors_are_one_line_with_exit_code_2(args, needle, tmp_path):
+    proc = run_evaluate(*args, "eval.episodes=2", f"hydra.run.dir={tmp_path}/run", f"hydra.sweep.dir={tmp_path}/m",
+                        cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "run").exists() and not (tmp_path / "m").exists()
