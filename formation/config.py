@@ -194,8 +194,8 @@ class SimConfig:
 
     device: str = "cpu"
     """torch device for every tensor."""
-    compile: str = "auto"
-    """``auto`` (compile when torch.compile works), ``on`` or ``off`` (eager)."""
+    compile: str = "off"
+    """``auto`` (compile when torch.compile works, else eager with a warning), ``on`` or ``off`` (eager)."""
     threads: int = 0
     """torch intra-op threads; 0 keeps torch's default."""
 

@@ -31,7 +31,7 @@ def test_default_config_equals_the_dataclass_defaults():
     """The YAML files restate the dataclass defaults (with their comments); they must not drift apart."""
     composed = common.check_config(common.compose("evaluate", []))
     defaults = Config()
-    for group in ("env", "reward", "heuristic", "apf", "eval"):
+    for group in ("env", "reward", "heuristic", "apf", "eval", "sim"):
         got, want = vars(getattr(composed, group)), vars(getattr(defaults, group))
         assert {k: list(v) if isinstance(v, tuple) else v for k, v in want.items()} == got, group
 
