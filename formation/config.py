@@ -162,6 +162,8 @@ class APFConfig:
     """Longest escape, steps."""
     escape_gap: float = 0.35
     """Gap (UAV surface to tree surface) the boundary following keeps from the soft-nearest trees, m."""
+    escape_leave: float = 0.19
+    """An escape ends once the UAV is this much closer to its target than where it began, m."""
     escape_softness: float = 0.1
     """Temperature of the soft minimum over tree gaps that defines the followed boundary, m."""
     escape_gain: float = 2.0
@@ -201,6 +203,64 @@ class SimConfig:
 
 
 @dataclass
+class PPOConfig:
+    """rsl-rl PPO for one learner (SPEC 8). Paper: lr, gamma, clip, [64, 64] ReLU, Gaussian; the rest ours."""
+
+    learning_rate: float = 3e-4
+    """Adam learning rate (paper)."""
+    gamma: float = 0.99
+    """Discount (paper)."""
+    lam: float = 0.95
+    """GAE lambda (ours)."""
+    clip_param: float = 0.2
+    """PPO clip epsilon (paper)."""
+    num_learning_epochs: int = 5
+    """Epochs per update (ours)."""
+    num_mini_batches: int = 4
+    """Mini-batches per epoch (ours)."""
+    entropy_coef: float = 0.0
+    """Entropy bonus (ours)."""
+    value_loss_coef: float = 1.0
+    """Value loss weight (ours)."""
+    max_grad_norm: float = 1.0
+    """Gradient clip (ours)."""
+    schedule: str = "fixed"
+    """Learning-rate schedule: fixed (paper: one learning rate) or adaptive (KL-based, rsl-rl's default)."""
+    desired_kl: float = 0.01
+    """Target KL for the adaptive schedule (ours)."""
+    hidden_dims: list[int] = field(default_factory=lambda: [64, 64])
+    """Actor and critic hidden layers (paper)."""
+    activation: str = "relu"
+    """Hidden activation (paper)."""
+    init_std: float = 1.0
+    """Initial Gaussian std, m/s (rsl-rl's default; ours to change)."""
+    obs_normalization: bool = False
+    """Empirical observation normalisation (ours)."""
+    num_envs: int = 1024
+    """Parallel envs of the learner (ours)."""
+    num_steps_per_env: int = 24
+    """Rollout length per iteration (ours)."""
+    save_interval: int = 50
+    """Iterations between checkpoints inside a stage."""
+
+
+@dataclass
+class ChainConfig:
+    """Chained training (SPEC 8) and the simultaneous baselines (SPEC 9)."""
+
+    mode: str = "chain"
+    """chain | simultaneous_shared (one policy for all UAVs) | simultaneous_independent (one PPO per UAV)."""
+    order: list[int] | None = None
+    """UAV training order; default the formation centre first, then the rest by index (ours)."""
+    steps_per_stage: int = 1_000_000
+    """Learner env steps per stage, num_envs x steps (paper: 1 M)."""
+    rounds: int = 3
+    """Refinement passes after the first (paper: up to 3)."""
+    stage_eval_episodes: int = 100
+    """Episodes of the quick evaluation after each stage (ours)."""
+
+
+@dataclass
 class Config:
     """Everything the simulator and an evaluation need, grouped as in ``conf/``."""
 
@@ -210,6 +270,22 @@ class Config:
     apf: APFConfig = field(default_factory=APFConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+
+
+@dataclass
+class TrainConfig(Config):
+    """A training run: the task groups plus the chain, PPO and run settings."""
+
+    chain: ChainConfig = field(default_factory=ChainConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    seed: int = 0
+    """Seeds everything: network initialisation, PPO sampling and the training episode stream."""
+    resume: bool = False
+    """Continue the run in hydra.run.dir from its last finished stage or checkpoint."""
+    overwrite: bool = False
+    """Allow starting afresh in a dir that already holds a run (its results are replaced)."""
+    final_eval: bool = True
+    """Evaluate the final policies against the APF on the same episodes at the end."""
 
 
 def _positive(key: str, value: float) -> None:
@@ -311,7 +387,7 @@ def validate_heuristic(heuristic: HeuristicConfig, prefix: str = "heuristic") ->
 
 def validate_apf(apf: APFConfig, env: EnvConfig, prefix: str = "apf") -> None:
     for key in ("k_slot", "k_target", "k_tree", "k_uav", "escape_progress", "escape_min_distance", "escape_gap",
-                "escape_gain", "goal_taper"):
+                "escape_leave", "escape_gain", "goal_taper"):
         _non_negative(f"{prefix}.{key}", getattr(apf, key))
     for key in ("tree_influence", "uav_influence"):
         value = getattr(apf, key)
@@ -349,6 +425,41 @@ def validate_sim(sim: SimConfig, prefix: str = "sim") -> None:
         raise ConfigError(f"{prefix}.device", f"{sim.device!r} requested but CUDA is not available")
 
 
+def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
+    for key in ("learning_rate", "init_std", "clip_param", "desired_kl"):
+        _positive(f"{prefix}.{key}", getattr(ppo, key))
+    for key in ("gamma", "lam"):
+        value = getattr(ppo, key)
+        if not 0 <= value <= 1:
+            raise ConfigError(f"{prefix}.{key}", f"must be in [0, 1], got {value}")
+    for key in ("num_learning_epochs", "num_mini_batches", "num_envs", "num_steps_per_env", "save_interval"):
+        if getattr(ppo, key) < 1:
+            raise ConfigError(f"{prefix}.{key}", f"must be at least 1, got {getattr(ppo, key)}")
+    if not ppo.hidden_dims or min(ppo.hidden_dims) < 1:
+        raise ConfigError(f"{prefix}.hidden_dims", f"must be a non-empty list of positive sizes, got {ppo.hidden_dims}")
+    _choice(f"{prefix}.schedule", ppo.schedule, ("fixed", "adaptive"))
+    _choice(f"{prefix}.activation", ppo.activation, ("relu", "elu", "tanh", "selu", "leaky_relu", "gelu"))
+
+
+def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> None:
+    _choice(f"{prefix}.mode", chain.mode, ("chain", "simultaneous_shared", "simultaneous_independent"))
+    if chain.steps_per_stage < 1:
+        raise ConfigError(f"{prefix}.steps_per_stage", f"must be at least 1, got {chain.steps_per_stage}")
+    if chain.rounds < 0:
+        raise ConfigError(f"{prefix}.rounds", f"must be zero or positive, got {chain.rounds}")
+    if chain.stage_eval_episodes < 0:
+        raise ConfigError(f"{prefix}.stage_eval_episodes", f"must be zero or positive, got {chain.stage_eval_episodes}")
+    if chain.order is not None:
+        bad = [u for u in chain.order if not 0 <= u < num_uavs]
+        if bad:
+            raise ConfigError(f"{prefix}.order", f"names UAV {bad[0]}, which does not exist (num_uavs = {num_uavs})")
+        if len(set(chain.order)) != len(chain.order):
+            twice = next(u for u in chain.order if chain.order.count(u) > 1)
+            raise ConfigError(f"{prefix}.order", f"names UAV {twice} twice")
+        if not chain.order:
+            raise ConfigError(f"{prefix}.order", "must name at least one UAV")
+
+
 def validate(cfg: Config) -> None:
     """Validate every group of ``cfg``; raises :class:`ConfigError` naming the first bad key."""
     validate_env(cfg.env)
@@ -357,3 +468,7 @@ def validate(cfg: Config) -> None:
     validate_apf(cfg.apf, cfg.env)
     validate_eval(cfg.eval)
     validate_sim(cfg.sim)
+    if isinstance(getattr(cfg, "ppo", None), PPOConfig):
+        validate_ppo(cfg.ppo)
+    if isinstance(getattr(cfg, "chain", None), ChainConfig):
+        validate_chain(cfg.chain, cfg.env.num_uavs)

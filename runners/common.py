@@ -24,13 +24,16 @@ from omegaconf.errors import OmegaConfBaseException
 
 from formation.config import (
     APFConfig,
+    ChainConfig,
     Config,
     ConfigError,
     EnvConfig,
     EvalConfig,
     HeuristicConfig,
+    PPOConfig,
     RewardConfig,
     SimConfig,
+    TrainConfig,
     validate,
 )
 
@@ -51,7 +54,7 @@ class EvaluateConfig(Config):
 
 
 SCHEMAS = {"env": EnvConfig, "reward": RewardConfig, "heuristic": HeuristicConfig, "apf": APFConfig,
-           "eval": EvalConfig, "sim": SimConfig}
+           "eval": EvalConfig, "sim": SimConfig, "chain": ChainConfig, "ppo": PPOConfig}
 
 
 def register_configs() -> None:
@@ -60,6 +63,7 @@ def register_configs() -> None:
     for group, schema in SCHEMAS.items():
         cs.store(group=group, name=f"{group}_schema", node=schema)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
+    cs.store(name="run_schema", node=TrainConfig)
 
 
 def fail(message: str) -> None:
@@ -94,7 +98,8 @@ def describe_error(err: BaseException) -> str:
 def _suggest(name: str, full_key: str) -> str:
     parent = full_key.rsplit(".", 1)[0] if "." in full_key else ""
     schema = SCHEMAS.get(parent)
-    names = list(schema.__dataclass_fields__) if schema else list(EvaluateConfig.__dataclass_fields__)
+    names = list(schema.__dataclass_fields__) if schema else [*EvaluateConfig.__dataclass_fields__,
+                                                               *TrainConfig.__dataclass_fields__]
     close = difflib.get_close_matches(name, names, n=1)
     return f" (did you mean {parent + '.' if parent else ''}{close[0]}?)" if close else ""
 

@@ -1,0 +1,15 @@
+# The paper's chain (SPEC 8): one UAV learns at a time, 1 M of its steps per stage, then refinement passes.
+defaults:
+  - chain_schema
+  - _self_
+
+# chain | simultaneous_shared | simultaneous_independent
+mode: chain
+# UAV training order; null = the formation centre first, then the rest by index (ours)
+order: null
+# learner env steps per stage, num_envs x steps (paper: 1 M)
+steps_per_stage: 1000000
+# refinement passes after the first pass (paper: up to 3)
+rounds: 3
+# episodes of the quick evaluation after each stage, count (ours)
+stage_eval_episodes: 100

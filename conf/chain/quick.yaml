@@ -1,0 +1,15 @@
+# A short chain for a first look (a few minutes on a laptop CPU): not the paper's budget.
+defaults:
+  - chain_schema
+  - _self_
+
+# chain | simultaneous_shared | simultaneous_independent
+mode: chain
+# UAV training order; null = the formation centre first, then the rest by index (ours)
+order: null
+# learner env steps per stage, count (ours: 1/10 of the paper's)
+steps_per_stage: 100000
+# refinement passes after the first pass (ours)
+rounds: 1
+# episodes of the quick evaluation after each stage, count (ours)
+stage_eval_episodes: 50

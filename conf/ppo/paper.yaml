@@ -1,0 +1,41 @@
+# rsl-rl PPO (SPEC 8). paper: lr, gamma, clip, [64, 64] ReLU actor and critic, Gaussian policy.
+defaults:
+  - ppo_schema
+  - _self_
+
+# Adam learning rate (paper: 3e-4)
+learning_rate: 3.0e-4
+# discount (paper: 0.99)
+gamma: 0.99
+# GAE lambda (ours)
+lam: 0.95
+# PPO clip epsilon (paper: 0.2)
+clip_param: 0.2
+# epochs per update, count (ours)
+num_learning_epochs: 5
+# mini-batches per epoch, count (ours)
+num_mini_batches: 4
+# entropy bonus coefficient (ours)
+entropy_coef: 0.0
+# value loss weight (ours)
+value_loss_coef: 1.0
+# gradient-norm clip (ours)
+max_grad_norm: 1.0
+# learning-rate schedule: fixed (paper: one learning rate) | adaptive (rsl-rl's KL schedule)
+schedule: fixed
+# target KL of the adaptive schedule (ours)
+desired_kl: 0.01
+# actor and critic hidden layers (paper: [64, 64])
+hidden_dims: [64, 64]
+# hidden activation (paper: ReLU)
+activation: relu
+# initial std of the Gaussian policy, m/s (rsl-rl's default 1.0; the action range is +-0.4)
+init_std: 1.0
+# empirical observation normalisation, bool (ours)
+obs_normalization: false
+# parallel envs of the learner, count (ours)
+num_envs: 1024
+# rollout steps per env and iteration, count (ours)
+num_steps_per_env: 24
+# iterations between checkpoints inside a stage, count (ours)
+save_interval: 50

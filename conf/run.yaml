@@ -1,0 +1,32 @@
+# A training run: the chain (or a simultaneous baseline), then the final evaluation against the APF.
+#   python runners/run.py reward.beta=0.05 chain.rounds=3
+defaults:
+  - run_schema
+  - env: default
+  - reward: paper
+  - heuristic: paper
+  - apf: tuned
+  - eval: default
+  - sim: cpu
+  - chain: paper
+  - ppo: paper
+  - _self_
+  - optional experiment: null
+
+# seeds everything: network initialisation, PPO sampling and the training episodes (ours)
+seed: 0
+# continue the run in hydra.run.dir from its last finished stage or checkpoint
+resume: false
+# allow starting afresh in a dir that already holds a run
+overwrite: false
+# evaluate the final policies against the APF on the same evaluation episodes
+final_eval: true
+
+hydra:
+  run:
+    dir: outputs/run/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/run/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

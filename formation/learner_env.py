@@ -1,0 +1,148 @@
+"""rsl-rl's VecEnv over the batched simulator: some UAVs learn, the others are flown by their controllers.
+
+With one learner UAV this is a chain stage; with every UAV learning one shared policy it is the
+``simultaneous_shared`` baseline (rsl-rl then sees num_envs x num_uavs envs). Rewards, dones and
+observations of the learners are flattened env-major: row ``e * k + j`` is learner ``j`` of env ``e``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from formation.config import EnvConfig, HeuristicConfig, RewardConfig
+from formation.controllers import Pilots
+from formation.heuristic import heuristic_scale, heuristic_velocity
+from formation.kernels import CAUSES, clip_action
+from formation.rewards import TERMS, shaping
+from formation.sim import ForestSim
+
+
+class EpisodeStats:
+    """Counts of the learners' episodes that ended since the last :meth:`take` (for train.jsonl)."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.clear()
+
+    def clear(self) -> None:
+        self.episodes = 0
+        self.successes = 0
+        self.causes = dict.fromkeys(CAUSES[1:], 0)
+        self.timeouts = 0
+        self.term_sums = torch.zeros(len(TERMS), device=self.device)
+        self.length_sum = 0
+
+    def take(self) -> dict:
+        n = max(self.episodes, 1)
+        row = {"episodes": self.episodes, "success_rate": self.successes / n if self.episodes else None,
+               "timeout_rate": self.timeouts / n if self.episodes else None,
+               "episode_length": self.length_sum / n if self.episodes else None}
+        row.update({f"collision_{c}": v / n if self.episodes else None for c, v in self.causes.items()})
+        row.update({t: float(v) / n if self.episodes else None for t, v in zip(TERMS, self.term_sums, strict=True)})
+        self.clear()
+        return row
+
+
+class LearnerVecEnv(VecEnv):
+    """The learners' view of ``num_envs`` batched forests, for rsl-rl's OnPolicyRunner.
+
+    Args:
+        env, reward, heuristic: task settings.
+        pilots: who flies each UAV; the learners are the UAVs it leaves external (assigned ``None``).
+        num_envs: parallel forests.
+        device: torch device.
+        seed: seed of the training episode stream (split ``train``).
+        compile: the simulator's compile mode.
+    """
+
+    def __init__(self, env: EnvConfig, reward: RewardConfig, heuristic: HeuristicConfig, pilots: Pilots,
+                 num_envs: int, device: str | torch.device = "cpu", seed: int = 0, compile: str = "off",
+                 sim: ForestSim | None = None):
+        self.learners = pilots.external
+        if not self.learners:
+            raise ValueError("no learner: every UAV has a controller")
+        self.env_cfg, self.reward_cfg, self.heuristic_cfg, self.pilots = env, reward, heuristic, pilots
+        watched = torch.zeros(env.num_uavs, dtype=torch.bool)
+        watched[self.learners] = reward.collision_ends_episode
+        self.sim = sim or ForestSim(env, reward, num_envs, device=device, split="train", seed=seed, watched=watched,
+                                    auto_reset=True, compile=compile)
+        self.sim.watched = watched.to(self.sim.device)
+        self.k = len(self.learners)
+        self.num_envs = num_envs * self.k
+        self.num_actions = 3
+        self.max_episode_length = env.max_steps
+        self.device = self.sim.device
+        self.cfg = {"env": env.__dict__, "reward": reward.__dict__, "heuristic": heuristic.__dict__}
+        self.progress = 0.0
+        """Fraction of the stage done, in [0, 1]: drives the heuristic's schedule."""
+        self.stats = EpisodeStats(self.device)
+        self.timing = {"sim": 0.0, "teammates": 0.0}
+        self._idx = torch.tensor(self.learners, device=self.device)
+
+    @property
+    def episode_length_buf(self) -> torch.Tensor:
+        return self.sim.state.step.repeat_interleave(self.k)
+
+    @episode_length_buf.setter
+    def episode_length_buf(self, value: torch.Tensor) -> None:
+        pass  # episode lengths belong to the simulator; rsl-rl only sets them for random starts
+
+    def get_observations(self) -> TensorDict:
+        obs = self.sim.obs[:, self._idx].reshape(self.num_envs, -1)
+        return TensorDict({"policy": obs}, batch_size=[self.num_envs], device=self.device)
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        sim, st = self.sim, self.sim.state
+        request = actions.view(sim.num_envs, self.k, 3)
+        scale = heuristic_scale(self.heuristic_cfg, self.progress)
+        if scale > 0 and self.heuristic_cfg.lam > 0:
+            guide = heuristic_velocity(st.pos, st.targets, self.heuristic_cfg.lam * scale, self.heuristic_cfg.eps)
+            request = request + guide[:, self._idx]
+        t0 = time.perf_counter()
+        full = self.pilots.actions(sim, request)
+        t1 = time.perf_counter()
+        start, targets = st.pos[:, self._idx].clone(), st.targets[:, self._idx].clone()
+        result = sim.step(full)
+        # the end-of-step position of envs that reset is gone from the state: rebuild it from the executed
+        # velocity (the simulator computes p_new = p_old + dt * clip(a) the same way)
+        executed, _ = clip_action(full[:, self._idx], sim.params.max_speed, sim.params.ball)
+        before = (targets - start).norm(dim=-1)
+        after = (targets - start - sim.params.dt * executed).norm(dim=-1)
+        t2 = time.perf_counter()
+        self.pilots.reset(result.done.nonzero().squeeze(-1))
+        self.timing["teammates"] += t1 - t0
+        self.timing["sim"] += t2 - t1
+        terms = result.terms[:, self._idx]
+        r = self.reward_cfg
+        extra = shaping(result.cause[:, self._idx], result.success.unsqueeze(-1), before, after, r.collision_penalty,
+                        r.progress_weight, r.arrival_bonus)
+        rewards = (terms.sum(-1) + extra).reshape(-1)
+        dones = result.done.repeat_interleave(self.k)
+        extras = {"time_outs": result.timeout.repeat_interleave(self.k), "log": self._log(result)}
+        return self.get_observations(), rewards, dones, extras
+
+    def _log(self, result) -> dict:
+        done = result.done
+        if not bool(done.any()):
+            return {}
+        ids = done.nonzero().squeeze(-1)
+        sums = result.term_sums[ids][:, self._idx]  # (D, k, 4)
+        causes = result.episode_cause[ids]
+        log = {f"/episode_reward/{t}": sums[..., j].reshape(-1) for j, t in enumerate(TERMS)}
+        log["/metrics/success"] = result.success[ids].float()
+        for code, cause in enumerate(CAUSES[1:], start=1):
+            log[f"/termination/{cause}"] = (causes == code).float()
+        log["/termination/time_out"] = result.timeout[ids].float()
+        s = self.stats
+        s.episodes += len(ids)
+        s.successes += int(result.success[ids].sum())
+        s.timeouts += int(result.timeout[ids].sum())
+        for code, cause in enumerate(CAUSES[1:], start=1):
+            s.causes[cause] += int((causes == code).sum())
+        s.term_sums += sums.mean(1).sum(0)
+        s.length_sum += int(result.steps[ids].sum())
+        return log

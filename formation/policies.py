@@ -1,0 +1,126 @@
+"""Frozen policies: plain-tensor policy files and a controller that runs many of them in one batched call.
+
+A policy file holds an rsl-rl ``MLPModel`` actor as plain tensors (linear layers, observation normaliser,
+activation name), so it loads with ``torch.load(..., weights_only=True)`` and cannot execute code. The
+:class:`FrozenPolicies` controller stacks the weights of P policies and evaluates them together with
+``torch.baddbmm`` (one matrix product per layer for all policies), deterministic mean action, no heuristic.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from formation.sim import ForestSim
+
+POLICY_FORMAT = 1
+_ACTIVATIONS = {"relu": F.relu, "elu": F.elu, "tanh": torch.tanh, "selu": F.selu, "leaky_relu": F.leaky_relu,
+                "gelu": F.gelu, "sigmoid": torch.sigmoid, "identity": lambda x: x}
+
+
+class PolicyError(RuntimeError):
+    """A policy file that is missing, unreadable or does not fit the task."""
+
+
+def policy_from_actor(actor: torch.nn.Module, activation: str) -> dict:
+    """Plain-tensor description of an rsl-rl MLPModel actor (Linear layers in order, normaliser, activation)."""
+    state = {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()}
+    layer_ids = sorted({int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k))})
+    weights = [state[f"mlp.{i}.weight"] for i in layer_ids]
+    biases = [state[f"mlp.{i}.bias"] for i in layer_ids]
+    obs_dim = weights[0].shape[1]
+    normalizer = getattr(actor, "obs_normalizer", None)
+    if "obs_normalizer._mean" in state:
+        mean, std = state["obs_normalizer._mean"].reshape(obs_dim), state["obs_normalizer._std"].reshape(obs_dim)
+        eps = float(normalizer.eps)
+    else:
+        mean, std, eps = torch.zeros(obs_dim), torch.ones(obs_dim), 0.0
+    return {"format": POLICY_FORMAT, "activation": activation, "weights": weights, "biases": biases,
+            "obs_mean": mean, "obs_std": std, "obs_eps": eps}
+
+
+def save_policy(policy: dict, path: str | Path) -> None:
+    """Write a policy file atomically (temporary name, then rename)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(policy, tmp)
+    os.replace(tmp, path)
+
+
+def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 3) -> dict:
+    """Read a policy file safely (``weights_only=True``) and check it fits ``obs_dim`` and ``action_dim``."""
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyError(f"policy file {path} does not exist")
+    try:
+        policy = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - truncated or foreign files raise many types
+        reason = f"{type(err).__name__}: truncated or not a policy"
+        raise PolicyError(f"policy file {path} is unreadable ({reason})") from err
+    if not isinstance(policy, dict) or policy.get("format") != POLICY_FORMAT or "weights" not in policy:
+        raise PolicyError(f"policy file {path} is not a policy of this project")
+    got_obs, got_act = policy["weights"][0].shape[1], policy["weights"][-1].shape[0]
+    if obs_dim is not None and got_obs != obs_dim:
+        raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {obs_dim}")
+    if got_act != action_dim:
+        raise PolicyError(f"policy file {path} outputs {got_act} actions, the task takes {action_dim}")
+    return policy
+
+
+def policy_forward(policy: dict, obs: torch.Tensor) -> torch.Tensor:
+    """Mean action of one policy, (B, 3), from observations (B, obs_dim): the per-policy reference."""
+    act = _ACTIVATIONS[policy["activation"]]
+    x = (obs - policy["obs_mean"].to(obs)) / (policy["obs_std"].to(obs) + policy["obs_eps"])
+    last = len(policy["weights"]) - 1
+    for i, (w, b) in enumerate(zip(policy["weights"], policy["biases"], strict=True)):
+        x = F.linear(x, w.to(obs), b.to(obs))
+        if i < last:
+            x = act(x)
+    return x
+
+
+class FrozenPolicies:
+    """Flies UAVs ``uavs`` with their frozen policies, all evaluated in one batched pass per layer."""
+
+    name = "policy"
+
+    def __init__(self, policies: dict[int, dict], device: torch.device | str):
+        if not policies:
+            raise ValueError("FrozenPolicies needs at least one policy")
+        self.uavs = sorted(policies)
+        stack = [policies[u] for u in self.uavs]
+        shapes = {tuple(tuple(w.shape) for w in p["weights"]) for p in stack}
+        activations = {p["activation"] for p in stack}
+        if len(shapes) != 1 or len(activations) != 1:
+            raise ValueError("frozen policies must share one architecture to be stacked")
+        self.activation = _ACTIVATIONS[activations.pop()]
+        self.weights = [torch.stack([p["weights"][i] for p in stack]).transpose(1, 2).contiguous().to(device)
+                        for i in range(len(stack[0]["weights"]))]
+        self.biases = [torch.stack([p["biases"][i] for p in stack]).unsqueeze(1).to(device)
+                       for i in range(len(stack[0]["biases"]))]
+        self.mean = torch.stack([p["obs_mean"] for p in stack]).unsqueeze(1).to(device)
+        self.scale = 1.0 / (torch.stack([p["obs_std"] for p in stack]).unsqueeze(1).to(device)
+                            + torch.tensor([p["obs_eps"] for p in stack], device=device).view(-1, 1, 1))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Mean actions (P, B, 3) of the P policies from their observations (P, B, obs_dim)."""
+        x = (obs - self.mean) * self.scale
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = self.activation(x)
+        return x
+
+    def act(self, sim: ForestSim) -> torch.Tensor:
+        actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
+        obs = sim.obs[:, self.uavs].transpose(0, 1)
+        actions[:, self.uavs] = self.forward(obs).transpose(0, 1)
+        return actions
+
+    def reset(self, env_ids: torch.Tensor) -> None:
+        pass

@@ -1,0 +1,117 @@
+"""Train a chain of PPO policies (or a simultaneous baseline) and evaluate it against the APF.
+
+    python runners/run.py reward.beta=0.05 chain.rounds=3
+    python runners/run.py experiment=quick
+    python runners/run.py ... resume=true hydra.run.dir=<that run's dir>
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from formation.chain import STATE_FILE, ChainTrainer, RunError, describe, make_frozen_pilots  # noqa: E402
+from formation.config import ConfigError, TrainConfig  # noqa: E402
+from formation.evaluate import run_episodes  # noqa: E402
+from formation.metrics import summarize  # noqa: E402
+from formation.policies import PolicyError  # noqa: E402
+from runners import common  # noqa: E402
+from runners.evaluate import format_table, pilots_for, write_results  # noqa: E402
+
+RUN_FILES = ("stages", "policies", "export", "eval", STATE_FILE, "train.jsonl", "run.json", "config.yaml")
+IGNORED_ON_RESUME = ("resume", "overwrite")
+
+
+def prepare_run_dir(run_dir: Path, cfg: TrainConfig, dcfg: DictConfig) -> None:
+    """Refuse to clobber a run, check a resumed run's config, clear it when overwrite=true."""
+    has_run = (run_dir / STATE_FILE).exists()
+    if cfg.resume and not has_run:
+        common.fail(f"resume=true but {run_dir} holds no run (no {STATE_FILE}); give its dir with hydra.run.dir=")
+    if has_run and not cfg.resume and not cfg.overwrite:
+        common.fail(f"{run_dir} already holds a run: pass resume=true to continue it or overwrite=true to replace it")
+    resolved = OmegaConf.to_container(dcfg, resolve=True)
+    if cfg.resume:
+        saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+        diff = sorted(_differences(saved, resolved))
+        if diff:
+            common.fail(f"resume=true with a config that differs from the run's in {', '.join(diff[:5])}")
+        return
+    if cfg.overwrite:
+        for name in RUN_FILES:
+            path = run_dir / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(dcfg, resolve=True))
+    meta = {"git_commit": common.git_commit(), "command": sys.argv, "seed": cfg.seed,
+            "overrides": list(HydraConfig.get().overrides.task), "torch": torch.__version__, **describe(cfg)}
+    (run_dir / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _differences(a, b, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b)):
+            if not prefix and key in IGNORED_ON_RESUME:
+                continue
+            out += _differences(a.get(key), b.get(key), f"{prefix}{key}.")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
+
+
+def stage_evaluator(cfg: TrainConfig):
+    """The quick evaluation after each stage: training split (never the reported one), trained policies
+    plus the APF for UAVs without one."""
+
+    def evaluate(policies: dict[int, dict], stage: int) -> dict:
+        quick = TrainConfig(**{k: getattr(cfg, k) for k in ("env", "reward", "heuristic", "apf", "sim")})
+        quick.eval.episodes = quick.eval.batch_size = cfg.chain.stage_eval_episodes
+        quick.eval.split, quick.eval.seed, quick.eval.progress = "train", 10_000 + cfg.seed, False
+        rows = run_episodes(quick, make_frozen_pilots(quick, policies))
+        return summarize(rows, quick.eval.seed, cfg.env.dt) | {"stage": stage}
+
+    return evaluate
+
+
+def final_evaluation(cfg: TrainConfig, run_dir: Path, policies: dict[int, dict]) -> dict:
+    """The trained policies and the APF on the same evaluation episodes; both metrics.json under eval/."""
+    results = {}
+    for name, factory in (("ppo", make_frozen_pilots(cfg, policies)), ("apf", pilots_for(cfg, "apf"))):
+        rows = run_episodes(cfg, factory)
+        metrics = summarize(rows, cfg.eval.seed, cfg.env.dt) | {"controller": name, "split": cfg.eval.split,
+                                                               "git_commit": common.git_commit()}
+        write_results(run_dir / "eval" / name, rows, metrics)
+        print(format_table(metrics, f"{name} on {cfg.eval.episodes} evaluation episodes (seed {cfg.eval.seed})"))
+        results[name] = metrics
+    return results
+
+
+def task(dcfg: DictConfig) -> None:
+    try:
+        cfg: TrainConfig = common.check_config(dcfg)
+    except ConfigError as err:
+        common.fail(str(err))
+    if cfg.sim.threads:
+        torch.set_num_threads(cfg.sim.threads)
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    prepare_run_dir(run_dir, cfg, dcfg)
+    trainer = ChainTrainer(cfg, run_dir, progress=True, stage_eval=stage_evaluator(cfg))
+    try:
+        trainer.run()
+        policies = trainer.policies()
+    except (RunError, PolicyError) as err:
+        common.fail(str(err))
+    if cfg.final_eval:
+        final_evaluation(cfg, run_dir, policies)
+    print(f"run finished: {run_dir}")
+
+
+if __name__ == "__main__":
+    common.main("run", task)
