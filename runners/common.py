@@ -155,16 +155,17 @@ def precheck(config_name: str, argv: list[str], extra_check: Callable[[Config], 
             if extra_check is not None:
                 extra_check(obj)
         except ConfigError as err:
-            fail(f"{err.key}={_value_of(err.key, overrides)}: {str(err).split(': ', 1)[1]}")
+            value = _value_of(err.key, overrides)
+            fail(f"{err.key}{'=' + value if value is not None else ''}: {str(err).split(': ', 1)[1]}")
         except Exception as err:  # noqa: BLE001 - composition errors come in many types
             fail(describe_error(err))
 
 
-def _value_of(key: str, overrides: list[str]) -> str:
+def _value_of(key: str, overrides: list[str]) -> str | None:
     for o in overrides:
         if o.lstrip("+~").split("=", 1)[0] == key:
             return o.split("=", 1)[1]
-    return "(default)"
+    return None
 
 
 def git_commit() -> str:

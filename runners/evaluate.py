@@ -16,15 +16,55 @@ from omegaconf import DictConfig, OmegaConf
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from formation.apf import APF  # noqa: E402
-from formation.config import Config, ConfigError  # noqa: E402
+from formation.chain import STATE_FILE, make_frozen_pilots  # noqa: E402
+from formation.config import Config, ConfigError, EnvConfig, validate_env  # noqa: E402
 from formation.controllers import Hover, Pilots  # noqa: E402
 from formation.evaluate import PilotsFactory, run_episodes  # noqa: E402
 from formation.metrics import json_safe, summarize  # noqa: E402
+from formation.policies import PolicyError, load_policy  # noqa: E402
 from runners import common  # noqa: E402
 
 
-def pilots_for(cfg: Config, controller: str) -> PilotsFactory:
+def run_policies(run_dir: Path, cfg: Config) -> dict[int, dict]:
+    """The final policies of a finished training run (UAVs without one fly the APF, as in training)."""
+    state = run_dir / STATE_FILE
+    if not state.exists() or not (run_dir / "policies").is_dir():
+        raise ConfigError("run", f"{run_dir} holds no policies (is it a training run dir?)")
+    progress = json.loads(state.read_text())
+    if len(progress.get("finished", [])) < progress.get("stages", 0):
+        raise ConfigError("run", f"{run_dir} is not finished ({len(progress['finished'])} of {progress['stages']} "
+                                 "stages): resume it first")
+    obs_dim = 3 + 6 + 3 * cfg.env.obs_trees + 6
+    files = {u: run_dir / "policies" / f"uav{u}.pt" for u in range(cfg.env.num_uavs)}
+    try:
+        policies = {u: load_policy(path, obs_dim) for u, path in files.items() if path.exists()}
+    except PolicyError as err:
+        raise ConfigError("run", str(err)) from err
+    if not policies:
+        raise ConfigError("run", f"{run_dir} holds no policies")
+    return policies
+
+
+def run_env(run_dir: Path, cfg: Config, overrides: list[str]) -> Config:
+    """``cfg`` with the run's own env group (the task its policies learned), then the command line's env.* keys."""
+    saved = run_dir / "config.yaml"
+    if not saved.exists():
+        raise ConfigError("run", f"{run_dir} has no config.yaml: not a training run dir")
+    env = OmegaConf.merge(OmegaConf.structured(EnvConfig), OmegaConf.load(saved).env)
+    mine = [o for o in overrides if o.startswith("env.")]
+    if mine:
+        env = OmegaConf.merge(env, OmegaConf.from_dotlist([o[len("env."):] for o in mine]))
+    cfg.env = OmegaConf.to_object(env)
+    validate_env(cfg.env)
+    return cfg
+
+
+def pilots_for(cfg: Config, controller: str, run_dir: Path | None = None) -> PilotsFactory:
     """The pilots factory for ``controller``: every UAV flown by it."""
+    if controller == "ppo":
+        if run_dir is None:
+            raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
+        return make_frozen_pilots(cfg, run_policies(run_dir, cfg))
     if controller == "apf":
         return lambda sim: Pilots(sim.num_uavs, APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device))
     if controller == "hover":
@@ -37,10 +77,10 @@ def format_table(metrics: dict, title: str) -> str:
 
     def row(name: str, key: str, scale: float = 1.0, unit: str = "", ci_key: str | None = None) -> str:
         mean, ci = metrics.get(f"{key}_mean", metrics.get(key)), metrics.get(ci_key or f"{key}_ci95")
-        if mean is None:
+        if mean is None or mean != mean:  # missing or nan (no successful episode)
             return f"  {name:<24} n/a"
         text = f"{mean * scale:9.3f}{unit}"
-        if ci and ci[0] is not None:
+        if ci and ci[0] is not None and ci[0] == ci[0]:
             text += f"   [{ci[0] * scale:.3f}, {ci[1] * scale:.3f}]"
         return f"  {name:<24}{text}"
 
@@ -66,11 +106,11 @@ def write_results(out_dir: Path, rows: list[dict], metrics: dict) -> None:
             f.write(json.dumps(json_safe(r)) + "\n")
 
 
-def evaluate(cfg: Config, controller: str) -> tuple[list[dict], dict]:
+def evaluate(cfg: Config, controller: str, run_dir: Path | None = None) -> tuple[list[dict], dict]:
     """Run the evaluation of ``controller`` and return its rows and metrics."""
     if cfg.sim.threads:
         torch.set_num_threads(cfg.sim.threads)
-    rows = run_episodes(cfg, pilots_for(cfg, controller))
+    rows = run_episodes(cfg, pilots_for(cfg, controller, run_dir))
     metrics = summarize(rows, cfg.eval.seed, cfg.env.dt)
     metrics.update(controller=controller, split=cfg.eval.split)
     return rows, metrics
@@ -79,9 +119,16 @@ def evaluate(cfg: Config, controller: str) -> tuple[list[dict], dict]:
 def task(dcfg: DictConfig) -> dict:
     try:
         cfg = common.check_config(dcfg)
+        run_dir = Path(cfg.run) if cfg.run else None
+        if cfg.controller == "ppo":
+            if run_dir is None:
+                raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
+            cfg = run_env(run_dir, cfg, list(HydraConfig.get().overrides.task))
+        factory_check = pilots_for(cfg, cfg.controller, run_dir)  # fails early on a bad run dir
+        del factory_check
     except ConfigError as err:
         common.fail(str(err))
-    rows, metrics = evaluate(cfg, cfg.controller)
+    rows, metrics = evaluate(cfg, cfg.controller, run_dir)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     metrics["git_commit"] = common.git_commit()
     write_results(out_dir, rows, metrics)
@@ -90,5 +137,15 @@ def task(dcfg: DictConfig) -> dict:
     return metrics
 
 
+def precheck_run(cfg: Config) -> None:
+    """Before Hydra starts: controller=ppo needs a run dir with a config and every policy."""
+    if cfg.controller != "ppo":
+        return
+    if not cfg.run:
+        raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
+    run_dir = Path(cfg.run)
+    run_policies(run_dir, run_env(run_dir, cfg, []))
+
+
 if __name__ == "__main__":
-    common.main("evaluate", task)
+    common.main("evaluate", task, extra_check=precheck_run)

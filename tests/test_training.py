@@ -1,0 +1,167 @@
+"""The learner's VecEnv, batched frozen policies, and a tiny chain trained, killed, resumed and evaluated."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from rsl_rl.models import MLPModel
+from tensordict import TensorDict
+
+from formation.apf import APF
+from formation.chain import plan_stages, train_cfg_dict
+from formation.config import APFConfig, EnvConfig, HeuristicConfig, PPOConfig, RewardConfig, TrainConfig
+from formation.controllers import Pilots
+from formation.learner_env import LearnerVecEnv
+from formation.policies import FrozenPolicies, load_policy, policy_forward, policy_from_actor, save_policy
+from formation.sim import ForestSim
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ["env.num_uavs=3", "chain.order=[1,0]", "chain.rounds=1", "chain.steps_per_stage=1024", "ppo.num_envs=32",
+        "ppo.num_steps_per_env=8", "ppo.save_interval=1", "chain.stage_eval_episodes=4", "eval.episodes=6",
+        "eval.batch_size=6", "env.max_steps=60", "eval.progress=false"]
+
+
+def make_actor(obs_dim: int, normalize: bool) -> MLPModel:
+    obs = TensorDict({"policy": torch.zeros(4, obs_dim)}, batch_size=[4])
+    cfg = train_cfg_dict(PPOConfig(obs_normalization=normalize))["actor"]
+    actor = MLPModel(obs, {"actor": ["policy"]}, "actor", 3, hidden_dims=cfg["hidden_dims"],
+                     activation=cfg["activation"], obs_normalization=normalize,
+                     distribution_cfg=cfg["distribution_cfg"])
+    if normalize:
+        actor.obs_normalizer.update(torch.randn(64, obs_dim) * 3 + 1)
+    return actor
+
+
+def test_frozen_policies_in_one_batched_call_equal_each_policy_alone():
+    torch.manual_seed(0)
+    actors = [make_actor(33, normalize=(i % 2 == 0)) for i in range(4)]
+    policies = {u: policy_from_actor(a, "relu") for u, a in zip([0, 2, 5, 7], actors, strict=True)}
+    frozen = FrozenPolicies(policies, "cpu")
+    obs = torch.randn(4, 50, 33)
+    batched = frozen.forward(obs)
+    for p, (u, policy) in enumerate(sorted(policies.items())):
+        alone = policy_forward(policy, obs[p])
+        with torch.no_grad():
+            rsl = actors[[0, 2, 5, 7].index(u)](TensorDict({"policy": obs[p]}, batch_size=[50]))
+        torch.testing.assert_close(batched[p], alone, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(alone, rsl, atol=1e-5, rtol=1e-5)
+
+
+def test_policy_files_load_safely_and_reject_the_wrong_task(tmp_path):
+    policy = policy_from_actor(make_actor(33, True), "relu")
+    save_policy(policy, tmp_path / "p.pt")
+    loaded = load_policy(tmp_path / "p.pt", obs_dim=33)
+    torch.testing.assert_close(loaded["weights"][0], policy["weights"][0])
+    from formation.policies import PolicyError
+
+    with pytest.raises(PolicyError, match="33-dim"):
+        load_policy(tmp_path / "p.pt", obs_dim=21)
+    (tmp_path / "cut.pt").write_bytes((tmp_path / "p.pt").read_bytes()[:300])
+    with pytest.raises(PolicyError, match="unreadable"):
+        load_policy(tmp_path / "cut.pt")
+    with pytest.raises(PolicyError, match="does not exist"):
+        load_policy(tmp_path / "none.pt")
+
+
+def test_learner_vecenv_speaks_rsl_rl():
+    env, reward = EnvConfig(num_uavs=3, max_steps=5), RewardConfig()
+    sim_envs = 8
+    pilots = Pilots(3, APF(APFConfig(), env, sim_envs, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(env, reward, HeuristicConfig(), pilots, sim_envs)
+    obs = venv.get_observations()
+    assert obs["policy"].shape == (8, 33) and venv.num_envs == 8 and venv.num_actions == 3
+    for _ in range(5):
+        obs, rewards, dones, extras = venv.step(torch.zeros(8, 3))
+    assert rewards.shape == (8,) and dones.shape == (8,) and extras["time_outs"].shape == (8,)
+    assert dones.all() and extras["time_outs"].all()  # the 5-step limit, reported as time-outs
+    assert {"/episode_reward/R_obs", "/metrics/success", "/termination/time_out"} <= set(extras["log"])
+    assert (venv.episode_length_buf == 0).all()  # reset in place
+
+
+def test_shared_learners_flatten_env_major():
+    env = EnvConfig(num_uavs=3)
+    pilots = Pilots(3, None)
+    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 4)
+    assert venv.num_envs == 12
+    sim: ForestSim = venv.sim
+    torch.testing.assert_close(venv.get_observations()["policy"].view(4, 3, -1), sim.obs)
+
+
+def test_heuristic_is_added_to_the_learner_action_before_clipping():
+    env = EnvConfig(num_uavs=2)
+    pilots = Pilots(2, None)
+    with_h = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(lam=0.05), pilots, 2)
+    without = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(schedule="off"), Pilots(2, None), 2)
+    start = with_h.sim.state.pos.clone()
+    with_h.step(torch.zeros(4, 3))
+    without.step(torch.zeros(4, 3))
+    moved = (with_h.sim.state.pos - start).norm(dim=-1)
+    assert (moved > 0).all() and torch.equal(without.sim.state.pos, start)
+
+
+def test_stage_plan():
+    cfg = TrainConfig()
+    stages = plan_stages(cfg)
+    assert len(stages) == 9 * 4 and stages[0].uav == 4 and [s.uav for s in stages[:3]] == [4, 0, 1]
+    assert stages[9].round == 1 and stages[9].uav == 4
+
+
+def run(*args: str, cwd: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROOT / "runners" / "run.py"), *args], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def test_tiny_chain_trains_resumes_after_a_kill_and_evaluates(tmp_path):
+    run_dir = tmp_path / "run"
+    args = [*TINY, f"hydra.run.dir={run_dir}"]
+    proc = run(*args, cwd=tmp_path)
+    deadline = time.time() + 240
+    state = run_dir / "state.json"
+    while time.time() < deadline and proc.poll() is None:
+        if state.exists() and json.loads(state.read_text())["finished"]:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[1][-2000:]
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finished_at_kill = json.loads(state.read_text())["finished"]
+    assert 1 <= len(finished_at_kill) < 4
+
+    again = run(*args, cwd=tmp_path)
+    _, err = again.communicate(timeout=300)
+    assert again.returncode == 2 and "already holds a run" in err  # never clobbers without resume/overwrite
+
+    resumed = run(*args, "resume=true", cwd=tmp_path)
+    out, err = resumed.communicate(timeout=400)
+    assert resumed.returncode == 0, err[-3000:]
+    assert json.loads(state.read_text())["finished"] == [0, 1, 2, 3]
+    rows = [json.loads(line) for line in (run_dir / "train.jsonl").read_text().splitlines()]
+    assert {r["stage"] for r in rows} == {0, 1, 2, 3}
+    assert {"stage", "uav", "round", "iteration", "learner_steps", "mean_reward", "R_obs", "success_rate",
+            "wall_s"} <= set(rows[-1])
+    for name in ("ppo", "apf"):
+        metrics = json.loads((run_dir / "eval" / name / "metrics.json").read_text())
+        assert metrics["episodes"] == 6
+    assert (run_dir / "export" / "uav0.pt").exists() and (run_dir / "export" / "uav1.onnx").exists()
+    assert not (run_dir / "policies" / "uav2.pt").exists()  # not in chain.order: it flew the APF
+
+    ev = subprocess.run([sys.executable, str(ROOT / "runners" / "evaluate.py"), "controller=ppo", f"run={run_dir}",
+                         "eval.episodes=4", "eval.batch_size=4", "eval.seed=9", "eval.progress=false",
+                         f"hydra.run.dir={tmp_path / 'ev'}"], capture_output=True, text=True, timeout=300,
+                        cwd=tmp_path)
+    assert ev.returncode == 0, ev.stderr[-2000:]
+    assert json.loads((tmp_path / "ev" / "metrics.json").read_text())["episodes"] == 4
+
+
+def test_resume_without_a_run_is_a_clear_error(tmp_path):
+    proc = run(*TINY, "resume=true", f"hydra.run.dir={tmp_path / 'empty'}", cwd=tmp_path)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 2 and err.strip().startswith("error:") and "holds no run" in err
