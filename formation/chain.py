@@ -20,12 +20,15 @@ import math
 import os
 import re
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+from rsl_rl.env import VecEnv
 from rsl_rl.runners import OnPolicyRunner
+from tensordict import TensorDict
 from tqdm import tqdm
 
 from formation.apf import APF
@@ -154,7 +157,8 @@ class ChainTrainer:
         self.device = torch.device(cfg.sim.device)
         self.policy_dir = self.run_dir / "policies"
         self.obs_dim = 3 + 6 + 3 * cfg.env.obs_trees + 6
-        samples_per_step = cfg.ppo.num_envs * (cfg.env.num_uavs if cfg.chain.mode == "simultaneous_shared" else 1)
+        # every mode spends the same learner samples: in the simultaneous ones each env step teaches N UAVs
+        samples_per_step = cfg.ppo.num_envs * (1 if cfg.chain.mode == "chain" else cfg.env.num_uavs)
         self.iterations = max(1, math.ceil(cfg.chain.steps_per_stage / (samples_per_step * cfg.ppo.num_steps_per_env)))
         self.samples_per_iteration = samples_per_step * cfg.ppo.num_steps_per_env
 
@@ -182,7 +186,10 @@ class ChainTrainer:
         for stage in self.stages:
             if stage.index in state["finished"]:
                 continue
-            self._run_stage(stage)
+            if self.cfg.chain.mode == "simultaneous_independent":
+                self._run_independent_stage(stage)
+            else:
+                self._run_stage(stage)
             state["finished"].append(stage.index)
             write_json(self.run_dir / STATE_FILE, state)
 
@@ -246,12 +253,55 @@ class ChainTrainer:
             save_policy(policy, self.policy_dir / f"uav{u}.pt")
         if self._last_stage_of(stage):
             self._export(runner, learners)
-        if self.stage_eval is not None and cfg.chain.stage_eval_episodes > 0:
+        self._stage_eval(stage, stage_dir)
+        write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+
+    def _run_independent_stage(self, stage: Stage) -> None:
+        """Every UAV learns at once, each with its own rsl-rl PPO, on one shared simulator."""
+        cfg = self.cfg
+        n = cfg.env.num_uavs
+        stage_dir = self.run_dir / "stages" / stage.name
+        stage_dir.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(cfg.seed * 100_003 + stage.index)
+        venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, Pilots(n, None), cfg.ppo.num_envs,
+                             device=self.device, seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
+        group = IndependentLearners(venv, cfg.ppo, self.device)
+        done_before = group.load_latest(stage_dir, self._previous_dir(stage))
+        bar = tqdm(total=self.iterations, initial=done_before, unit="it", disable=not self.progress,
+                   desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]")
+        started = time.time()
+        for done in range(done_before + 1, self.iterations + 1):
+            venv.progress = done / self.iterations
+            info = group.iteration()
+            row = self._train_row(stage, done, group, venv, info, started)
+            with open(self.run_dir / "train.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+            bar.update(1)
+            bar.set_postfix(success=f"{row['success_rate']:.2f}" if row["success_rate"] is not None else "-",
+                            sps=f"{row['samples_per_s']:.0f}")
+            if done % cfg.ppo.save_interval == 0:
+                group.save(stage_dir, f"model_{done - 1}.pt")
+        bar.close()
+        group.save(stage_dir, "final.pt")
+        for old in stage_dir.glob("uav*/model_*.pt"):
+            old.unlink()
+        for u, runner in enumerate(group.runners):
+            save_policy(policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation), self.policy_dir / f"uav{u}.pt")
+            if self._last_stage_of(stage):
+                self._export(runner, [u])
+        self._stage_eval(stage, stage_dir)
+        write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+
+    def _previous_dir(self, stage: Stage) -> Path | None:
+        return None if stage.index == 0 else self.run_dir / "stages" / self.stages[stage.index - 1].name
+
+    def _stage_eval(self, stage: Stage, stage_dir: Path) -> None:
+        if self.stage_eval is not None and self.cfg.chain.stage_eval_episodes > 0:
             metrics = self.stage_eval(self.policies(), stage.index)
             write_json(stage_dir / "eval.json", metrics)
-            tqdm.write(f"{stage.name}: quick evaluation {metrics['success_rate']:.1%} success "
-                       f"on {metrics['episodes']} episodes") if self.progress else None
-        write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+            if self.progress:
+                tqdm.write(f"{stage.name}: quick evaluation {metrics['success_rate']:.1%} success "
+                           f"on {metrics['episodes']} episodes")
 
     def _last_stage_of(self, stage: Stage) -> bool:
         return all(later.uav != stage.uav for later in self.stages[stage.index + 1:])
@@ -274,8 +324,8 @@ class ChainTrainer:
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
                 runner.export_policy_to_onnx(str(export), f"uav{u}.onnx")
 
-    def _train_row(self, stage: Stage, done: int, runner: StageRunner, venv: LearnerVecEnv, info: dict,
-                   started: float) -> dict:
+    def _train_row(self, stage: Stage, done: int, runner: StageRunner | IndependentLearners, venv: LearnerVecEnv,
+                   info: dict, started: float) -> dict:
         rewards = runner.logger.rewbuffer
         stats = venv.stats.take()
         elapsed = time.time() - started
@@ -290,6 +340,100 @@ class ChainTrainer:
             "collect_s": info["collect_time"], "learn_s": info["learn_time"], "wall_s": elapsed,
             "action_std": float(info["action_std"].detach().mean()),
         }
+
+
+class _UAVView(VecEnv):
+    """One UAV's columns of a LearnerVecEnv in which every UAV learns: what its own PPO is built on."""
+
+    def __init__(self, venv: LearnerVecEnv, uav: int):
+        self.venv, self.uav = venv, uav
+        self.num_envs, self.num_actions = venv.sim.num_envs, 3
+        self.max_episode_length, self.device, self.cfg = venv.max_episode_length, venv.device, venv.cfg
+        self.episode_length_buf = venv.sim.state.step
+
+    def get_observations(self) -> TensorDict:
+        return TensorDict({"policy": self.venv.sim.obs[:, self.uav]}, batch_size=[self.num_envs], device=self.device)
+
+    def step(self, actions):
+        raise RuntimeError("stepped through IndependentLearners, not per UAV")
+
+
+class IndependentLearners:
+    """``simultaneous_independent``: one rsl-rl PPO per UAV, all collecting from the same batched envs.
+
+    The rollout mirrors rsl-rl's OnPolicyRunner.learn (act, env step, process_env_step, compute_returns,
+    update) for each UAV's algorithm; the loop over the UAVs' networks is the only loop over UAVs.
+    """
+
+    def __init__(self, venv: LearnerVecEnv, ppo: PPOConfig, device: torch.device):
+        self.venv, self.ppo = venv, ppo
+        self.views = [_UAVView(venv, u) for u in range(venv.sim.num_uavs)]
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.runners = [OnPolicyRunner(v, train_cfg_dict(ppo), None, str(device)) for v in self.views]
+        self.logger = _RewardBuffer()
+
+    def iteration(self) -> dict:
+        start = time.time()
+        algs = [r.alg for r in self.runners]
+        for alg in algs:
+            alg.train_mode()
+        n, e = len(algs), self.venv.sim.num_envs
+        with torch.inference_mode():
+            for _ in range(self.ppo.num_steps_per_env):
+                obs = [v.get_observations() for v in self.views]
+                actions = torch.stack([alg.act(o) for alg, o in zip(algs, obs, strict=True)], dim=1)
+                _, rewards, dones, extras = self.venv.step(actions.view(e * n, 3))
+                rewards, dones = rewards.view(e, n), dones.view(e, n)
+                time_outs = extras["time_outs"].view(e, n)
+                for u, alg in enumerate(algs):
+                    alg.process_env_step(self.views[u].get_observations(), rewards[:, u], dones[:, u],
+                                         {"time_outs": time_outs[:, u]})
+                self.logger.add(rewards.mean(1), dones[:, 0])
+            for u, alg in enumerate(algs):
+                alg.compute_returns(self.views[u].get_observations())
+        collect = time.time() - start
+        for alg in algs:
+            alg.update()
+        std = torch.stack([alg.get_policy().output_std.detach().mean() for alg in algs])
+        return {"collect_time": collect, "learn_time": time.time() - start - collect, "action_std": std}
+
+    def save(self, stage_dir: Path, name: str) -> None:
+        for u, runner in enumerate(self.runners):
+            (stage_dir / f"uav{u}").mkdir(exist_ok=True)
+            saved = runner.alg.save()
+            saved["iter"], saved["infos"] = int(name.split("_")[-1].split(".")[0]) if "_" in name else -1, None
+            tmp = stage_dir / f"uav{u}" / f"{name}.tmp"
+            torch.save(saved, tmp)
+            os.replace(tmp, stage_dir / f"uav{u}" / name)
+
+    def load_latest(self, stage_dir: Path, previous: Path | None) -> int:
+        """Load this stage's last checkpoint (iterations done) or the previous stage's final weights (0)."""
+        found = [latest_checkpoint(stage_dir / f"uav{u}") for u in range(len(self.runners))]
+        if all(found):
+            iters = {int(re.fullmatch(r"model_(\d+)\.pt", p.name).group(1)) for p in found}
+            if len(iters) == 1:
+                for runner, path in zip(self.runners, found, strict=True):
+                    runner.alg.load(torch.load(path, weights_only=True), None, True)
+                return iters.pop() + 1
+        if previous is not None:
+            for u, runner in enumerate(self.runners):
+                loaded = torch.load(previous / f"uav{u}" / "final.pt", weights_only=True)
+                runner.alg.load(loaded, {"actor": True, "critic": True, "optimizer": True}, True)
+        return 0
+
+
+class _RewardBuffer:
+    """Mean per-episode reward over the last 100 episodes (the UAVs' mean), like rsl-rl's logger."""
+
+    def __init__(self):
+        self.rewbuffer: deque = deque(maxlen=100)
+        self._sum = None
+
+    def add(self, rewards: torch.Tensor, dones: torch.Tensor) -> None:
+        self._sum = rewards.clone() if self._sum is None else self._sum + rewards
+        ended = dones.nonzero().squeeze(-1)
+        self.rewbuffer.extend(self._sum[ended].tolist())
+        self._sum[ended] = 0.0
 
 
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:

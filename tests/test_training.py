@@ -165,3 +165,20 @@ def test_resume_without_a_run_is_a_clear_error(tmp_path):
     proc = run(*TINY, "resume=true", f"hydra.run.dir={tmp_path / 'empty'}", cwd=tmp_path)
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 2 and err.strip().startswith("error:") and "holds no run" in err
+
+
+@pytest.mark.parametrize("mode", ["simultaneous_shared", "simultaneous_independent"])
+def test_simultaneous_baselines_spend_the_chain_budget(mode, tmp_path):
+    from formation.chain import ChainTrainer
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, 512, 0
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    chain_cfg = TrainConfig(env=cfg.env, chain=type(cfg.chain)(rounds=0, steps_per_stage=512), ppo=cfg.ppo)
+    trainer = ChainTrainer(cfg, tmp_path / mode, progress=False)
+    trainer.run()
+    rows = [json.loads(line) for line in (tmp_path / mode / "train.jsonl").read_text().splitlines()]
+    chain = ChainTrainer(chain_cfg, tmp_path / "chain", progress=False)
+    assert rows[-1]["total_learner_steps"] == len(chain.stages) * chain.iterations * chain.samples_per_iteration
+    assert set(trainer.policies()) == {0, 1}
