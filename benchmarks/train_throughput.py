@@ -1,0 +1,92 @@
+"""Learner samples/s of one chain stage: APF teammates vs 8 frozen policies, split into its parts.
+
+    python benchmarks/train_throughput.py [--envs 256 1024 4096] [--iterations 6] [--threads 2] [--compile auto]
+
+For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env,
+5 epochs, 4 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into
+simulation, teammate inference (APF or the batched frozen policies), the learner's own inference and
+bookkeeping, and the PPO update. Prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from formation.apf import APF  # noqa: E402
+from formation.chain import StageRunner, train_cfg_dict  # noqa: E402
+from formation.config import TrainConfig  # noqa: E402
+from formation.controllers import Pilots  # noqa: E402
+from formation.learner_env import LearnerVecEnv  # noqa: E402
+from formation.policies import FrozenPolicies, policy_from_actor  # noqa: E402
+
+
+def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str) -> dict:
+    cfg = TrainConfig()
+    cfg.ppo.num_envs = num_envs
+    device = torch.device("cpu")
+    n = cfg.env.num_uavs
+    learner = 4
+    pilots = Pilots(n, APF(cfg.apf, cfg.env, num_envs, n, device))
+    venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots.assign(learner, None), num_envs, device=device,
+                         compile=compile_mode)
+    runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, "cpu")
+    if teammates == "policies":
+        policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation)
+        mates = [u for u in range(n) if u != learner]
+        pilots.assign(mates, FrozenPolicies({u: policy for u in mates}, device))
+    # the loop of rsl-rl's OnPolicyRunner.learn, timed part by part
+    rows = []
+    for it in range(iterations + 1):
+        venv.timing.update(sim=0.0, teammates=0.0)
+        start = time.perf_counter()
+        with torch.inference_mode():
+            obs = venv.get_observations()
+            for _ in range(cfg.ppo.num_steps_per_env):
+                actions = runner.alg.act(obs)
+                obs, rewards, dones, extras = venv.step(actions)
+                runner.alg.process_env_step(obs, rewards, dones, extras)
+            runner.alg.compute_returns(obs)
+        collect = time.perf_counter() - start
+        runner.alg.update()
+        total = time.perf_counter() - start
+        if it > 0:  # the first iteration warms up (and compiles)
+            rows.append({"total": total, "collect": collect, "learn": total - collect, **venv.timing})
+    med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+    samples = num_envs * cfg.ppo.num_steps_per_env
+    med["learner_other"] = med["collect"] - med["sim"] - med["teammates"]
+    med["samples_per_s"] = samples / med["total"]
+    return med
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", type=int, nargs="+", default=[256, 1024, 4096])
+    parser.add_argument("--iterations", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--compile", default="auto", choices=["auto", "on", "off"])
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"# train throughput: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
+          f"{args.threads} threads, compile={args.compile}, 1 learner + 8 teammates, 24 steps/env, 5x4 updates")
+    print("| num_envs | teammates | learner samples/s | sim % | teammates % | learner act % | PPO update % |")
+    print("|---|---|---|---|---|---|---|")
+    for num_envs in args.envs:
+        for teammates in ("apf", "policies"):
+            m = measure(num_envs, teammates, args.iterations, args.compile)
+            share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
+            print(f"| {num_envs} | {'APF' if teammates == 'apf' else '8 frozen policies'} | "
+                  f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
+                  f"{share['learner_other']:.0f} | {share['learn']:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
