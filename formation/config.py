@@ -138,14 +138,14 @@ class HeuristicConfig:
 class APFConfig:
     """Artificial potential field baseline (SPEC 9). Defaults are the tuned gains (README, "APF")."""
 
-    k_slot: float = 0.8
+    k_slot: float = 1.2
     """Attraction to the formation slot p_des, 1/s."""
-    k_target: float = 0.3
+    k_target: float = 0.15
     """Attraction toward the own target, m/s (unit vector beyond 1 m)."""
     k_tree: float = 0.05
     """Tree repulsion gain, m^3/s."""
-    tree_influence: float = 0.6
-    """Tree clearance below which repulsion acts, m (<= sense radius)."""
+    tree_influence: float = 0.1
+    """UAV-surface to tree-surface gap below which tree repulsion acts, m (<= sense radius)."""
     k_uav: float = 0.03
     """UAV repulsion gain, m^3/s."""
     uav_influence: float = 0.4
@@ -160,15 +160,15 @@ class APFConfig:
     """No escape when this close to the target, m."""
     escape_steps: int = 100
     """Longest escape, steps."""
-    escape_gap: float = 0.35
+    escape_gap: float = 0.05
     """Gap (UAV surface to tree surface) the boundary following keeps from the soft-nearest trees, m."""
     escape_leave: float = 0.19
     """An escape ends once the UAV is this much closer to its target than where it began, m."""
-    escape_softness: float = 0.1
+    escape_softness: float = 0.02
     """Temperature of the soft minimum over tree gaps that defines the followed boundary, m."""
     escape_gain: float = 2.0
     """Radial gain holding the boundary following on its level set, 1/s."""
-    goal_taper: float = 0.5
+    goal_taper: float = 0.0
     """Tree repulsion is scaled by min(1, d_target / goal_taper)^2, m; 0 disables the taper."""
     output: str = "scale"
     """``scale``: shrink the vector so its largest axis fits the bound; ``clip``: clip each axis."""

@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# APF gain sweep on the TRAINING split only (eval=tune: split=train, 300 episodes, seed 0), SPEC 9.
+# Stage 1 (18 configs): repulsion reach and the escape's followed boundary.
+# Stage 2 (12 configs): attraction gains and the near-goal taper, at stage 1's best.
+# Stage 3 (8 configs): stage 1's best sat on the edge of its grid (smallest influence and gap), so extend
+# the grid below it, with the slot gain (stage 2's best sat on its edge too), at stage 2's best.
+# Each job writes multirun/tune_apf/<stage>/<job>/metrics.json; the summaries rank them by success.
+#   bash benchmarks/tune_apf.sh                  # all stages (38 configs)
+#   bash benchmarks/tune_apf.sh summary DIR...   # rank finished sweeps
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=.venv/bin/python
+
+summary() {
+  $PY - "$@" <<'PY'
+import json, pathlib, sys
+import yaml
+KEYS = ["k_slot", "k_target", "k_tree", "tree_influence", "escape_gap", "escape_softness", "goal_taper"]
+rows = []
+for d in sys.argv[1:]:
+    for m in sorted(pathlib.Path(d).glob("*/metrics.json")):
+        metrics = json.loads(m.read_text())
+        cfg = yaml.safe_load((m.parent / "config.yaml").read_text())["apf"]
+        rows.append((metrics["success_rate"], metrics["success_ci95"], " ".join(f"{k}={cfg[k]}" for k in KEYS)))
+rows.sort(key=lambda r: -r[0])
+for rate, ci, cfg in rows:
+    print(f"{100 * rate:5.1f}% [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]  {cfg}")
+PY
+}
+
+if [[ "${1:-}" == "summary" ]]; then
+  shift
+  summary "$@"
+  exit 0
+fi
+
+stage() {  # one Hydra multirun into $1 with the remaining overrides
+  local dir=$1; shift
+  rm -rf "$dir"
+  $PY runners/evaluate.py -m eval=tune "hydra.sweep.dir=$dir" "$@" >/dev/null
+}
+best() {  # value of key $2 in the best config of sweep dir $1
+  summary "$1" | head -1 | tr ' ' '\n' | sed -n "s/^$2=//p"
+}
+
+S1=multirun/tune_apf/stage1
+stage "$S1" apf.tree_influence=0.2,0.3,0.45 apf.escape_gap=0.1,0.15,0.25 apf.escape_softness=0.02,0.1
+echo "stage 1 (best 5):"; summary "$S1" | head -5
+
+S2=multirun/tune_apf/stage2
+stage "$S2" apf.tree_influence="$(best "$S1" tree_influence)" apf.escape_gap="$(best "$S1" escape_gap)" \
+  apf.escape_softness="$(best "$S1" escape_softness)" apf.k_slot=0.4,0.8,1.2 apf.k_target=0.15,0.3 apf.goal_taper=0,0.5
+echo "stages 1-2 (best 5):"; summary "$S1" "$S2" | head -5
+
+S3=multirun/tune_apf/stage3
+stage "$S3" apf.k_target="$(best "$S2" k_target)" apf.goal_taper="$(best "$S2" goal_taper)" \
+  apf.escape_softness="$(best "$S1" escape_softness)" apf.tree_influence=0.1,0.2 apf.escape_gap=0.05,0.1 \
+  apf.k_slot=1.2,1.6
+echo "all stages (best 5):"; summary "$S1" "$S2" "$S3" | head -5
