@@ -11,7 +11,7 @@ defaults:
   - chain: paper
   - ppo: paper
   - _self_
-  - optional experiment: null
+  - experiment: null
 
 # seeds everything: network initialisation, PPO sampling and the training episodes (ours)
 seed: 0

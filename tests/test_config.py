@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from formation.config import Config, ConfigError, EnvConfig, validate, validate_env
+from formation.config import Config, ConfigError, EnvConfig, TrainConfig, validate, validate_env
 from runners import common
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -22,16 +22,18 @@ def run_evaluate(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("group", sorted(p.name for p in (ROOT / "conf").iterdir() if p.is_dir()))
 def test_every_option_of_every_group_composes_and_validates(group):
-    for option in sorted((ROOT / "conf" / group).glob("*.yaml")):
-        cfg = common.compose("evaluate", [f"{group}={option.stem}"] + (["sim.device=cpu"] if group == "sim" else []))
+    options = sorted((ROOT / "conf" / group).glob("*.yaml"))
+    assert options
+    for option in options:
+        cfg = common.compose("run", [f"{group}={option.stem}"] + (["sim.device=cpu"] if group == "sim" else []))
         common.check_config(cfg)
 
 
 def test_default_config_equals_the_dataclass_defaults():
     """The YAML files restate the dataclass defaults (with their comments); they must not drift apart."""
-    composed = common.check_config(common.compose("evaluate", []))
-    defaults = Config()
-    for group in ("env", "reward", "heuristic", "apf", "eval", "sim"):
+    composed = common.check_config(common.compose("run", []))
+    defaults = TrainConfig()
+    for group in ("env", "reward", "heuristic", "apf", "eval", "sim", "chain", "ppo"):
         got, want = vars(getattr(composed, group)), vars(getattr(defaults, group))
         assert {k: list(v) if isinstance(v, tuple) else v for k, v in want.items()} == got, group
 
@@ -73,6 +75,23 @@ def test_too_many_trees_for_the_rejection_rules():
     boxed = EnvConfig(forest_x=(-0.3, 0.3), forest_y=(-0.3, 0.3), num_trees=1)
     with pytest.raises(ConfigError, match="env.num_trees"):
         validate_env(boxed)
+
+
+@pytest.mark.parametrize(("override", "key"), [
+    ("chain.order=[0,9]", "chain.order"),
+    ("chain.order=[1,1]", "chain.order"),
+    ("chain.mode=together", "chain.mode"),
+    ("chain.rounds=-1", "chain.rounds"),
+    ("ppo.num_envs=0", "ppo.num_envs"),
+    ("ppo.gamma=1.5", "ppo.gamma"),
+    ("ppo.hidden_dims=[]", "ppo.hidden_dims"),
+    ("experiment=nonsense", "experiment=nonsense"),
+])
+def test_training_values_are_checked_too(override, key, capsys):
+    with pytest.raises(SystemExit):
+        common.precheck("run", [override])
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and key in err, err
 
 
 def test_validate_accepts_the_defaults():
