@@ -90,7 +90,12 @@ def describe_error(err: BaseException) -> str:
     found = re.match(r"In '[^']*': Could not find '([^']*)'", lines[0]) or re.match(r"Could not find '([^']*)'",
                                                                                     lines[0])
     if found:
-        options = [ln for ln in lines[1:] if not ln.startswith("Available")]
+        options = []
+        for ln in lines[1:]:
+            if ln.startswith("Config search path"):
+                break
+            if not ln.startswith("Available"):
+                options.append(ln)
         return f"{found.group(1).replace('/', '=', 1)}: no such option; available: {', '.join(options)}"
     return " ".join(lines[:2])
 
