@@ -16,7 +16,7 @@ import torch
 from formation import kernels, rng
 from formation.config import EnvConfig, RewardConfig
 from formation.forest import sample_layout
-from formation.kernels import CAUSE_NONE, ObsOut, StepOut, StepParams
+from formation.kernels import ObsOut, StepParams
 from formation.patterns import formation_offsets
 
 PHANTOM = 1.0e4
@@ -102,16 +102,43 @@ def step_params(env: EnvConfig, reward: RewardConfig) -> StepParams:
 
 
 def compiled(fn, mode: str):
-    """``fn`` compiled by torch.compile when ``mode`` is on/auto and compile works; eager otherwise."""
+    """``fn`` compiled by torch.compile (``on``, ``auto``) or ``fn`` itself (``off``).
+
+    torch.compile is lazy: a backend that cannot compile fails at the first call, not here. With ``auto`` the
+    returned function therefore runs the compiled code and, the first time that raises where ``fn`` itself
+    succeeds on the same arguments, warns and stays eager from then on. With ``on`` failures propagate.
+    Compiled code is cached on disk by inductor (``TORCHINDUCTOR_CACHE_DIR``, default
+    ``/tmp/torchinductor_$USER``), so a later run with the same shapes skips most of the compile time.
+    """
     if mode == "off":
         return fn
+    # dynamo keeps at most recompile_limit graphs per function across all simulators of a process: one per
+    # shape, and a second when a step mixes inference tensors (made under torch.inference_mode) with the
+    # normal tensors of a fresh state. Beyond the default limit (8) it would silently run eager.
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     try:
-        return torch.compile(fn, dynamic=False)
+        fast = torch.compile(fn, dynamic=False)
     except Exception as err:  # noqa: BLE001 - any backend failure falls back to eager
         if mode == "on":
             raise
         warnings.warn(f"torch.compile unavailable ({err}); running eager", stacklevel=2)
         return fn
+    if mode == "on":
+        return fast
+    current = [fast]
+
+    def run(*args, **kwargs):
+        if current[0] is fn:
+            return fn(*args, **kwargs)
+        try:
+            return current[0](*args, **kwargs)
+        except Exception as err:  # noqa: BLE001 - see above
+            result = fn(*args, **kwargs)  # an error of fn itself propagates from here, compiled code kept
+            warnings.warn(f"torch.compile failed ({type(err).__name__}: {err}); running eager", stacklevel=2)
+            current[0] = fn
+            return result
+
+    return run
 
 
 class ForestSim:
@@ -127,7 +154,7 @@ class ForestSim:
         watched: UAVs whose collision ends the episode, shape (N,) bool; default all (evaluation).
         auto_reset: reset finished envs in place with the next episode index (training); otherwise they
             stay finished until :meth:`reset` (evaluation in fixed batches).
-        compile: ``off``, ``on`` or ``auto`` for the step and observation kernels.
+        compile: ``off``, ``on`` or ``auto`` for the step (:func:`kernels.sim_step`); see :func:`compiled`.
     """
 
     def __init__(self, env: EnvConfig, reward: RewardConfig, num_envs: int, device: str | torch.device = "cpu",
@@ -145,8 +172,11 @@ class ForestSim:
         self.num_tree_slots = max(env.num_trees, env.obs_trees, 1)
         self.select = min(self.num_tree_slots, max(env.obs_trees, 6))
         self.obs_dim = 3 + 6 + 3 * env.obs_trees + 6
-        self._physics = compiled(kernels.physics_step, compile)
-        self._observe = compiled(kernels.observe, compile)
+        self._obs_params = kernels.ObsParams(env.obs_trees, self.select, env.sense_radius, env.normalize_dir)
+        # one graph for dynamics + rewards, episode bookkeeping, resets and observation (reset() observes eager)
+        self._step = compiled(kernels.sim_step, compile)
+        self._layouts = kernels.LayoutQueue(self.offsets, env, self.num_tree_slots, ahead=max(256, min(num_envs, 1024)),
+                                            phantom=PHANTOM)
         self._next_episode = 0
         self.state = self._empty_state()
         self.obs = torch.zeros(num_envs, self.num_uavs, self.obs_dim, device=self.device)
@@ -205,9 +235,9 @@ class ForestSim:
         self.finished[env_ids] = False
 
     def _refresh_obs(self) -> None:
-        st, cfg = self.state, self.env_cfg
-        out: ObsOut = self._observe(st.pos, st.vel, st.targets, st.trees, st.leader, self.offsets, cfg.obs_trees,
-                                    self.select, cfg.sense_radius, cfg.normalize_dir)
+        st = self.state
+        out: ObsOut = kernels.observe(st.pos, st.vel, st.targets, st.trees, st.leader, self.offsets,
+                                      *self._obs_params)
         self.obs = out.obs
         st.tree_idx = out.tree_idx
 
@@ -217,45 +247,40 @@ class ForestSim:
         return self.state.leader.unsqueeze(1) + self.offsets
 
     def step(self, actions: torch.Tensor) -> StepResult:
-        """Fly every UAV with ``actions`` (E, N, 3) m/s (clipped here), end and reset finished episodes."""
-        st = self.state
-        out: StepOut = self._physics(st.pos, actions, st.targets, st.trees, st.tree_idx, st.leader,
-                                     st.leader_target, self.offsets, self.params)
-        live = ~self.finished
-        live3 = live.view(-1, 1, 1)
-        st.pos = torch.where(live3, out.pos, st.pos)
-        st.vel = torch.where(live3, out.vel, st.vel)
-        st.leader = torch.where(live.view(-1, 1), out.leader, st.leader)
-        st.step += live.long()
-        st.path_cost += live * (out.vel.norm(dim=-1).sum(-1) * self.params.dt)
-        st.stability_sum += live * out.stability.mean(-1)
-        st.min_clearance = torch.where(live, torch.minimum(st.min_clearance, out.min_clearance.amin(-1)),
-                                       st.min_clearance)
-        st.term_sums += live3 * out.terms
-        result = self._end_episodes(out, live)
-        if self.auto_reset:
-            self._auto_reset(result.done)
-        self._refresh_obs()
-        return result
+        """Fly every UAV with ``actions`` (E, N, 3) m/s (clipped here), end and reset finished episodes.
 
-    def _end_episodes(self, out: StepOut, live: torch.Tensor) -> StepResult:
+        One call of :func:`kernels.sim_step`; the finished envs restart (with ``auto_reset``) from layouts
+        sampled ahead, the i-th finished env (in env order) taking the next episode index plus i, as
+        :meth:`_auto_reset` would.
+        """
         st = self.state
-        ending = torch.where(self.watched, out.cause, CAUSE_NONE)
-        crashed = (ending != CAUSE_NONE).any(-1)
-        # the episode's cause is the first in kernels' priority order among the watched UAVs
-        nonzero = torch.where(ending == CAUSE_NONE, 99, ending)
-        episode_cause = torch.where(crashed, nonzero.amin(-1), CAUSE_NONE)
-        success = out.reached.all(-1) & ~crashed & live
-        terminated = (success | crashed) & live
-        timeout = (st.step >= self.env_cfg.max_steps) & ~terminated & live
-        done = terminated | timeout
-        self.finished |= done
-        return StepResult(
-            terms=out.terms, cause=out.cause, done=done, success=success, terminated=terminated, timeout=timeout,
-            episode_cause=torch.where(done, episode_cause, CAUSE_NONE), episode=st.episode.clone(),
-            steps=st.step.clone(), path_cost=st.path_cost.clone(),
-            stability=st.stability_sum / st.step.clamp(min=1), min_clearance=st.min_clearance.clone(),
-            term_sums=st.term_sums.clone(), reached=out.reached)
+        layouts, slot0 = None, 0
+        if self.auto_reset:
+            layouts, slot0 = self._layouts.window(self.split, self.seed, self._next_episode, self.num_envs)
+        before = kernels.EpisodeState(
+            pos=st.pos, vel=st.vel, targets=st.targets, trees=st.trees, leader=st.leader,
+            leader_target=st.leader_target, step=st.step, episode=st.episode, tree_idx=st.tree_idx,
+            path_cost=st.path_cost, stability_sum=st.stability_sum, min_clearance=st.min_clearance,
+            term_sums=st.term_sums, finished=self.finished)
+        scalars = torch.tensor([slot0, self._next_episode], dtype=torch.int64, device=self.device)
+        after, self.obs, outcome = self._step(before, actions, self.offsets, self.watched, layouts, scalars[0],
+                                              scalars[1], self.params, self._obs_params, self.env_cfg.max_steps)
+        self._end_episodes(before, after)
+        if self.auto_reset:
+            self._next_episode += int(outcome.done.sum())
+        return StepResult(**outcome._asdict())
+
+    def _end_episodes(self, before: kernels.EpisodeState, after: kernels.EpisodeState) -> None:
+        """Store the state after a step: replace the fields a step has always replaced, write the others in
+        place (so references to them stay valid)."""
+        st = self.state
+        st.pos, st.vel, st.leader, st.min_clearance, st.tree_idx = (
+            after.pos, after.vel, after.leader, after.min_clearance, after.tree_idx)
+        for name in ("targets", "trees", "leader_target", "step", "episode", "path_cost", "stability_sum",
+                     "term_sums", "finished"):
+            old, new = getattr(before, name), getattr(after, name)
+            if new.untyped_storage().data_ptr() != old.untyped_storage().data_ptr():  # else unchanged: old itself
+                old.copy_(new)
 
     def _auto_reset(self, done: torch.Tensor) -> None:
         env_ids = done.nonzero().squeeze(-1)

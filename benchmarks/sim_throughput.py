@@ -1,0 +1,176 @@
+"""Simulator throughput in UAV-steps/s (num_envs x num_uavs x steps / seconds), printed as a markdown table.
+
+Rows: num_envs x torch threads. Columns:
+- ``compiled``: the production step, ``ForestSim.step(actions)`` with ``compile="on"`` (one graph per shape),
+  including the observation refresh and the reset of finished envs;
+- ``eager``: the same step without torch.compile;
+- ``naive``: :class:`formation.naive.NaiveForestSim` (sqrt distances, every tree, sorts), eager;
+- ``reference``: the numpy reference (``formation/reference.py``), one env at a time in a Python loop
+  (step + observation; a few envs and steps only: it does not depend on num_envs).
+
+Actions are uniform random in [-0.5, 0.5] m/s per axis (so some are clipped and UAVs crash now and then:
+about 2% of the envs end an episode each step and are reset). Each figure is the median of ``--repeats``
+timed runs after warm-up. Compile time (first call, per shape and thread count) is reported apart; inductor
+caches compiled code on disk, so a second run of this script compiles much faster.
+
+    .venv/bin/python benchmarks/sim_throughput.py            # full table, a few minutes
+    .venv/bin/python benchmarks/sim_throughput.py --quick    # 64 and 1024 envs, 2 threads
+    .venv/bin/python benchmarks/sim_throughput.py --exactness 2000   # also: K-nearest path check vs all trees
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from formation import kernels, reference  # noqa: E402
+from formation.config import EnvConfig, RewardConfig  # noqa: E402
+from formation.naive import NaiveForestSim  # noqa: E402
+from formation.sim import ForestSim  # noqa: E402
+
+
+def _actions(num_envs: int, num_uavs: int, count: int = 8) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(0)
+    return [torch.rand(num_envs, num_uavs, 3, generator=gen) - 0.5 for _ in range(count)]
+
+
+def time_sim(sim: ForestSim, steps: int, repeats: int, warmup: int = 3) -> tuple[float, float]:
+    """(median UAV-steps/s, seconds of the first two calls: the compiled step compiles twice, for a fresh
+    state and for one holding the inference tensors of a step)."""
+    acts = _actions(sim.num_envs, sim.num_uavs)
+    with torch.inference_mode():
+        start = time.perf_counter()
+        sim.step(acts[0])
+        sim.step(acts[1])
+        first = time.perf_counter() - start
+        for i in range(warmup):
+            sim.step(acts[i % len(acts)])
+        rates = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            for i in range(steps):
+                sim.step(acts[i % len(acts)])
+            rates.append(sim.num_envs * sim.num_uavs * steps / (time.perf_counter() - start))
+    return statistics.median(rates), first
+
+
+def time_reference(env: EnvConfig, reward: RewardConfig, envs: int, steps: int, repeats: int) -> float:
+    """UAV-steps/s of the numpy reference, one env at a time: step + observation."""
+    sim = ForestSim(env, reward, envs)
+    st = {k: v.numpy().astype(np.float64) for k, v in sim.state_dict().items()}
+    offsets = sim.offsets.numpy().astype(np.float64)
+    acts = [a.numpy().astype(np.float64) for a in _actions(envs, env.num_uavs)]
+    rates = []
+    for _ in range(repeats):
+        pos, vel, leader = st["pos"].copy(), st["vel"].copy(), st["leader"].copy()
+        start = time.perf_counter()
+        for t in range(steps):
+            for e in range(envs):
+                out = reference.step(pos[e], acts[t % len(acts)][e], st["targets"][e], st["trees"][e], leader[e],
+                                     st["leader_target"][e], offsets, env, reward)
+                pos[e], vel[e], leader[e] = out.new_pos, out.velocity, out.leader
+                reference.observation(pos[e], vel[e], st["targets"][e], st["trees"][e], leader[e], offsets, env)
+        rates.append(envs * env.num_uavs * steps / (time.perf_counter() - start))
+    return statistics.median(rates)
+
+
+def exactness(env: EnvConfig, reward: RewardConfig, num_envs: int, steps: int) -> dict[str, float]:
+    """Random flights: how often the path check against the K nearest trees differs from a check of all."""
+    sim = ForestSim(env, reward, num_envs, seed=7)
+    prm = sim.params
+    s = kernels.sample_fractions(prm.path_samples, sim.device)
+    counts = {"uav_steps": 0, "clearance_differs": 0, "reward_or_collision_differs": 0, "not_provably_exact": 0}
+    acts = _actions(num_envs, sim.num_uavs, 16)
+    with torch.inference_mode():
+        for t in range(steps):
+            st = sim.state
+            vel, _ = kernels.clip_action(acts[t % len(acts)], prm.max_speed, prm.ball)
+            new = st.pos + prm.dt * vel
+            near = kernels.tree_path_clearance(st.pos, new, st.trees, st.tree_idx, s, prm.tree_radius,
+                                               prm.tree_height)
+            full = kernels.tree_path_clearance(st.pos, new, st.trees, None, s, prm.tree_radius, prm.tree_height)
+            live = (~sim.finished).view(-1, 1)
+            bands = (prm.near_band, prm.danger_band, prm.near_penalty, prm.danger_penalty)
+            differs = (near != full).any(-1) & live
+            decision = ((kernels.obstacle_penalty(near, *bands) != kernels.obstacle_penalty(full, *bands))
+                        | ((near < prm.uav_radius).any(-1) != (full < prm.uav_radius).any(-1))) & live
+            provable = kernels.path_check_exact(st.pos, new, st.trees, st.tree_idx)
+            counts["uav_steps"] += int(live.sum()) * sim.num_uavs
+            counts["clearance_differs"] += int(differs.sum())
+            counts["reward_or_collision_differs"] += int(decision.sum())
+            counts["not_provably_exact"] += int((~provable & live).sum())
+            sim.step(acts[t % len(acts)])
+    return counts
+
+
+def _fmt(rate: float | None) -> str:
+    return "-" if rate is None else f"{rate / 1e6:.3f} M"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="64 and 1024 envs, 2 threads only")
+    parser.add_argument("--envs", type=int, nargs="*", default=None, help="num_envs values")
+    parser.add_argument("--threads", type=int, nargs="*", default=None, help="torch thread counts")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled column")
+    parser.add_argument("--no-naive", action="store_true", help="skip the naive column")
+    parser.add_argument("--exactness", type=int, default=0, metavar="STEPS",
+                        help="also measure the K-nearest path check against all trees over STEPS steps of 1024 envs")
+    args = parser.parse_args()
+    envs = args.envs or ([64, 1024] if args.quick else [1, 64, 256, 1024, 4096])
+    threads = args.threads or ([2] if args.quick else [1, 2])
+    env, reward = EnvConfig(), RewardConfig()
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
+          f"python {platform.python_version()}, load average {os.getloadavg()[0]:.2f}", flush=True)
+    rows, compile_times = [], []
+    for num_threads in threads:
+        torch.set_num_threads(num_threads)
+        ref = time_reference(env, reward, envs=4, steps=3, repeats=3)
+        for num_envs in envs:
+            # about 0.2 s of work per timed run for the fast columns
+            steps = max(5, min(200, 2_000_000 // (num_envs * env.num_uavs * 10) + 5))
+            row = {"envs": num_envs, "threads": num_threads, "reference": ref}
+            if not args.no_compile:
+                sim = ForestSim(env, reward, num_envs, compile="on")
+                row["compiled"], first = time_sim(sim, steps, args.repeats)
+                compile_times.append((num_envs, num_threads, first))
+            row["eager"], _ = time_sim(ForestSim(env, reward, num_envs), max(5, steps // 4), args.repeats)
+            if not args.no_naive:
+                row["naive"], _ = time_sim(NaiveForestSim(env, reward, num_envs), max(3, steps // 8), args.repeats)
+            rows.append(row)
+            print("  " + ", ".join(f"{k}={_fmt(v) if isinstance(v, float) else v}" for k, v in row.items()),
+                  flush=True)
+    print("\nUAV-steps/s (num_envs x 9 UAVs x steps / s), median of", args.repeats, "runs, random actions:\n")
+    print("| num_envs | threads | compiled | eager | naive | numpy reference |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['envs']} | {r['threads']} | {_fmt(r.get('compiled'))} | {_fmt(r.get('eager'))} | "
+              f"{_fmt(r.get('naive'))} | {_fmt(r['reference'])} |")
+    if compile_times:
+        print("\nFirst two calls of the compiled step (compile, or load from the inductor cache), s:\n")
+        print("| num_envs | threads | first two calls, s |")
+        print("|---:|---:|---:|")
+        for num_envs, num_threads, first in compile_times:
+            print(f"| {num_envs} | {num_threads} | {first:.1f} |")
+    if args.exactness:
+        torch.set_num_threads(max(threads))
+        counts = exactness(env, reward, 1024, args.exactness)
+        total = counts["uav_steps"]
+        print(f"\nK-nearest path check vs all trees, {args.exactness} steps x 1024 envs, {total} UAV-steps:")
+        for key in ("clearance_differs", "reward_or_collision_differs", "not_provably_exact"):
+            print(f"- {key}: {counts[key]} ({100 * counts[key] / max(total, 1):.4f}%)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""The compiled production step (torch.compile of kernels.sim_step) matches the eager one."""
+
+from __future__ import annotations
+
+import torch
+
+from formation.config import EnvConfig, RewardConfig
+from formation.sim import ForestSim
+
+
+def test_compiled_step_matches_eager():
+    env, reward = EnvConfig(), RewardConfig()
+    eager = ForestSim(env, reward, num_envs=8, seed=5, compile="off")
+    fast = ForestSim(env, reward, num_envs=8, seed=5, compile="on")
+    torch.testing.assert_close(fast.obs, eager.obs)
+    gen = torch.Generator().manual_seed(0)
+    dones = 0
+    for _ in range(20):
+        # some requests beyond the 0.4 m/s bound, so clipping is exercised; some UAVs crash and envs reset
+        actions = (torch.rand(8, env.num_uavs, 3, generator=gen) - 0.5) * 1.2
+        a, b = eager.step(actions), fast.step(actions)
+        for name in ("done", "success", "terminated", "timeout", "cause", "episode_cause", "episode", "steps",
+                     "reached"):
+            assert torch.equal(getattr(a, name), getattr(b, name)), name
+        for name in ("terms", "path_cost", "stability", "min_clearance", "term_sums"):
+            torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-5, atol=1e-4, msg=name)
+        torch.testing.assert_close(fast.state.pos, eager.state.pos, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(fast.obs, eager.obs, rtol=1e-5, atol=1e-5)
+        assert torch.equal(fast.state.tree_idx, eager.state.tree_idx)
+        assert torch.equal(fast.finished, eager.finished)
+        dones += int(a.done.sum())
+    assert dones > 0, "no episode ended: the reset path was not compared"
+
+
+def test_auto_falls_back_to_eager_when_compiled_code_fails(monkeypatch):
+    import pytest
+
+    from formation import sim as sim_module
+
+    def broken_compile(fn, **kwargs):
+        def run(*args, **kw):
+            raise RuntimeError("no C++ compiler")
+        return run
+
+    monkeypatch.setattr(sim_module.torch, "compile", broken_compile)
+    double = sim_module.compiled(lambda x: 2 * x, "auto")
+    with pytest.warns(UserWarning, match="running eager"):
+        assert torch.equal(double(torch.ones(2)), torch.full((2,), 2.0))
+    assert torch.equal(double(torch.ones(2)), torch.full((2,), 2.0))
+    with pytest.raises(RuntimeError):
+        sim_module.compiled(lambda x: 2 * x, "on")(torch.ones(2))
