@@ -22,6 +22,10 @@ overwrite: false
 # evaluate the final policies against the APF on the same evaluation episodes
 final_eval: true
 
+sim:
+  # training compiles the step (auto: falls back to eager with a warning); evaluations stay eager unless on
+  compile: auto
+
 hydra:
   run:
     dir: outputs/run/${now:%Y-%m-%d_%H-%M-%S}

@@ -27,9 +27,12 @@ class EpisodeHook:
 
 
 def make_sim(cfg: Config, num_envs: int) -> ForestSim:
-    """A simulator for evaluation: every UAV's collision ends the episode, no automatic reset."""
+    """A simulator for evaluation: every UAV's collision ends the episode, no automatic reset.
+
+    Evaluations run eager unless ``sim.compile=on``: one evaluation is too short to repay a compile.
+    """
     return ForestSim(cfg.env, cfg.reward, num_envs, device=cfg.sim.device, split=cfg.eval.split,
-                     seed=cfg.eval.seed, auto_reset=False, compile=cfg.sim.compile)
+                     seed=cfg.eval.seed, auto_reset=False, compile="on" if cfg.sim.compile == "on" else "off")
 
 
 def _rows(result: StepResult, ended: torch.Tensor, seed: int, split: str) -> list[dict]:

@@ -31,9 +31,11 @@ def test_every_option_of_every_group_composes_and_validates(group):
 
 def test_default_config_equals_the_dataclass_defaults():
     """The YAML files restate the dataclass defaults (with their comments); they must not drift apart."""
-    composed = common.check_config(common.compose("run", []))
+    evaluate, run = common.check_config(common.compose("evaluate", [])), common.check_config(common.compose("run", []))
     defaults = TrainConfig()
+    assert run.sim.compile == "auto"  # the one value run.yaml sets on purpose: training compiles its step
     for group in ("env", "reward", "heuristic", "apf", "eval", "sim", "chain", "ppo"):
+        composed = run if group in ("chain", "ppo") else evaluate
         got, want = vars(getattr(composed, group)), vars(getattr(defaults, group))
         assert {k: list(v) if isinstance(v, tuple) else v for k, v in want.items()} == got, group
 
