@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean-venv
+.PHONY: run test lint bench bench-train clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/python runners/evaluate.py controller=apf
+	$(BIN)/python runners/run.py experiment=ours
 
 test: $(STAMP)
 	$(BIN)/ruff check .
@@ -28,3 +28,6 @@ bench: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+bench-train: $(STAMP)
+	$(BIN)/python benchmarks/train_throughput.py

@@ -1,0 +1,41 @@
+# Our PPO settings (SPEC 14's levers): the paper's gamma, clip and [64, 64] ReLU networks, with ours for the rest.
+defaults:
+  - ppo_schema
+  - _self_
+
+# initial Adam learning rate, then adapted to desired_kl (ours: 1e-3; paper: 3e-4 fixed)
+learning_rate: 1.0e-3
+# discount (paper: 0.99)
+gamma: 0.99
+# GAE lambda (ours)
+lam: 0.95
+# PPO clip epsilon (paper: 0.2)
+clip_param: 0.2
+# epochs per update, count (ours)
+num_learning_epochs: 5
+# mini-batches per epoch, count (ours)
+num_mini_batches: 4
+# entropy bonus coefficient (ours)
+entropy_coef: 0.0
+# value loss weight (ours)
+value_loss_coef: 1.0
+# gradient-norm clip (ours)
+max_grad_norm: 1.0
+# learning-rate schedule: fixed | adaptive (ours: rsl-rl's KL-based schedule; paper: one learning rate)
+schedule: adaptive
+# target KL of the adaptive schedule (ours)
+desired_kl: 0.01
+# actor and critic hidden layers (paper: [64, 64])
+hidden_dims: [64, 64]
+# hidden activation (paper: ReLU)
+activation: relu
+# initial std of the Gaussian policy, m/s (ours: 0.3, fitted to the +-0.4 action range; rsl-rl: 1.0)
+init_std: 0.3
+# empirical observation normalisation, bool (ours: on)
+obs_normalization: true
+# parallel envs of the learner, count (ours: 256, so a 1 M stage gets 163 updates instead of 41)
+num_envs: 256
+# rollout steps per env and iteration, count (ours)
+num_steps_per_env: 24
+# iterations between checkpoints inside a stage, count (ours)
+save_interval: 50

@@ -1,0 +1,35 @@
+# Our training reward (SPEC 7, 14): the paper's four terms at the paper's weights, plus options of ours.
+defaults:
+  - reward_schema
+  - _self_
+
+# clearance at or below which the near band starts, m (paper: 0.35)
+near_band: 0.35
+# clearance below which the danger band starts, m (paper: 0.22)
+danger_band: 0.22
+# penalty per path sample inside the near band, reward units (paper: -10)
+near_penalty: -10.0
+# penalty per path sample inside the danger band, reward units (paper: -50)
+danger_penalty: -50.0
+# apply the same banded penalty to UAV clearance, bool (paper: "similarly")
+uav_penalties: true
+# path-cost weight alpha, per m/s of executed action (paper: 0.1)
+alpha: 0.1
+# formation-keeping weight beta, m (paper: 0.05)
+beta: 0.05
+# the constant in R_fc's denominator, m (paper: 0.01)
+formation_eps: 0.01
+# velocity-sync bonus R_vs, reward units (paper: 1.5)
+velocity_bonus: 1.5
+# velocity-sync tolerance |v - v_leader|, m/s (paper: 0.05)
+velocity_tolerance: 0.05
+# multiplier on R_obs, factor (ours: 0.005, so the graded penalty stops dwarfing the rest; paper: 1)
+obstacle_scale: 0.005
+# extra reward on the learner's collision step, reward units (ours: -100, the deterrent; paper: 0)
+collision_penalty: -100.0
+# weight of the progress term (reduction of distance to target per step), per m (ours: 25; paper: 0)
+progress_weight: 25.0
+# reward on a successful episode end, reward units (ours; paper: 0)
+arrival_bonus: 0.0
+# a learner collision ends its training episode, bool (ours: the paper does not say)
+collision_ends_episode: true
