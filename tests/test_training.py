@@ -26,7 +26,7 @@ from formation.sim import ForestSim
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["env.num_uavs=3", "chain.order=[1,0]", "chain.rounds=1", "chain.steps_per_stage=1024", "ppo.num_envs=32",
         "ppo.num_steps_per_env=8", "ppo.save_interval=1", "chain.stage_eval_episodes=4", "eval.episodes=6",
-        "eval.batch_size=6", "env.max_steps=60", "eval.progress=false"]
+        "eval.batch_size=6", "env.max_steps=60", "eval.progress=false", "sim.compile=off"]
 
 
 def make_actor(obs_dim: int, normalize: bool) -> MLPModel:
