@@ -307,11 +307,15 @@ class ChainTrainer:
         return all(later.uav != stage.uav for later in self.stages[stage.index + 1:])
 
     def _previous_checkpoint(self, stage: Stage) -> Path | None:
-        """The final checkpoint of this UAV's previous stage (refinement continues from its own weights)."""
+        """The final checkpoint of this UAV's previous stage (refinement continues from its own weights);
+        with ``chain.warm_start`` a UAV's first stage starts from the stage just before it."""
         for earlier in reversed(self.stages[: stage.index]):
             if earlier.uav == stage.uav:
                 path = self.run_dir / "stages" / earlier.name / "final.pt"
                 return path if path.exists() else None
+        if self.cfg.chain.warm_start and stage.index > 0:
+            path = self.run_dir / "stages" / self.stages[stage.index - 1].name / "final.pt"
+            return path if path.exists() else None
         return None
 
     def _export(self, runner: StageRunner, learners: list[int]) -> None:

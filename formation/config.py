@@ -258,6 +258,8 @@ class ChainConfig:
     """Refinement passes after the first (paper: up to 3)."""
     stage_eval_episodes: int = 100
     """Episodes of the quick evaluation after each stage (ours)."""
+    warm_start: bool = False
+    """A UAV's first stage starts from the weights of the policy trained last (ours; paper: from scratch)."""
 
 
 @dataclass

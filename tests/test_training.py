@@ -182,3 +182,21 @@ def test_simultaneous_baselines_spend_the_chain_budget(mode, tmp_path):
     chain = ChainTrainer(chain_cfg, tmp_path / "chain", progress=False)
     assert rows[-1]["total_learner_steps"] == len(chain.stages) * chain.iterations * chain.samples_per_iteration
     assert set(trainer.policies()) == {0, 1}
+
+
+def test_warm_start_begins_a_uav_from_the_policy_trained_before_it(tmp_path):
+    from formation.chain import ChainTrainer
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = 1, 256, 0
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    cold = ChainTrainer(cfg, tmp_path / "cold", progress=False)
+    cfg.chain.warm_start = True
+    warm = ChainTrainer(cfg, tmp_path / "warm", progress=False)
+    warm.run()
+    first, second, third = warm.stages[:3]  # first pass: two UAVs, then the first again (round 1)
+    assert warm._previous_checkpoint(first) is None
+    assert warm._previous_checkpoint(second) == tmp_path / "warm" / "stages" / first.name / "final.pt"
+    assert warm._previous_checkpoint(warm.stages[2]).parent.name == first.name  # refinement: its own weights
+    assert third.uav == first.uav and cold._previous_checkpoint(second) is None

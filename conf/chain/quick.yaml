@@ -13,3 +13,5 @@ steps_per_stage: 100000
 rounds: 1
 # episodes of the quick evaluation after each stage, count (ours)
 stage_eval_episodes: 50
+# a UAV's first stage starts from the weights of the policy trained last, bool (ours; paper: from scratch)
+warm_start: false
