@@ -473,22 +473,37 @@ class Layouts(NamedTuple):
 
 
 class Outcome(NamedTuple):
-    """One step's per-env outcome, taken before the reset (the fields of ``sim.StepResult``)."""
+    """One step's per-env outcome (``sim.StepResult``). Episode figures are meaningful where ``done``; they
+    are taken before the reset."""
 
     terms: torch.Tensor
+    """Reward terms per UAV (R_obs, R_pc, R_fc, R_vs). Shape: (E, N, 4)."""
     cause: torch.Tensor
+    """Collision cause code per UAV this step (kernels.CAUSES). Shape: (E, N)."""
     done: torch.Tensor
+    """The episode ended this step. Shape: (E,) bool."""
     success: torch.Tensor
+    """Ended with every UAV within reach_radius and no ending collision. Shape: (E,) bool."""
     terminated: torch.Tensor
+    """Ended by success or by a collision of a watched UAV. Shape: (E,) bool."""
     timeout: torch.Tensor
+    """Ended by the step limit and nothing else. Shape: (E,) bool."""
     episode_cause: torch.Tensor
+    """The cause that ended the episode (0 for success and time-outs). Shape: (E,) int64."""
     episode: torch.Tensor
+    """Episode index. Shape: (E,) int64."""
     steps: torch.Tensor
+    """Episode length, steps. Shape: (E,) int64."""
     path_cost: torch.Tensor
+    """Episode path cost, m. Shape: (E,)."""
     stability: torch.Tensor
+    """Episode formation stability score in (0, 1]. Shape: (E,)."""
     min_clearance: torch.Tensor
+    """Episode minimum clearance, m. Shape: (E,)."""
     term_sums: torch.Tensor
+    """Episode sums of the reward terms per UAV. Shape: (E, N, 4)."""
     reached: torch.Tensor
+    """UAVs within reach_radius at the last step. Shape: (E, N) bool."""
 
 
 def end_episodes(st: EpisodeState, out: StepOut, watched: torch.Tensor, dt: float, max_steps: int

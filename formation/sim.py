@@ -55,38 +55,8 @@ class SimState:
     """Per-UAV sums of R_obs, R_pc, R_fc, R_vs this episode. Shape: (E, N, 4)."""
 
 
-@dataclass
-class StepResult:
-    """One step's outcome. Episode figures are meaningful where ``done``; they are taken before the reset."""
-
-    terms: torch.Tensor
-    """Reward terms per UAV (R_obs, R_pc, R_fc, R_vs). Shape: (E, N, 4)."""
-    cause: torch.Tensor
-    """Collision cause code per UAV this step (kernels.CAUSES). Shape: (E, N)."""
-    done: torch.Tensor
-    """The episode ended this step. Shape: (E,) bool."""
-    success: torch.Tensor
-    """Ended with every UAV within reach_radius and no ending collision. Shape: (E,) bool."""
-    terminated: torch.Tensor
-    """Ended by success or by a collision of a watched UAV. Shape: (E,) bool."""
-    timeout: torch.Tensor
-    """Ended by the step limit and nothing else. Shape: (E,) bool."""
-    episode_cause: torch.Tensor
-    """The cause that ended the episode (0 for success and time-outs). Shape: (E,) int64."""
-    episode: torch.Tensor
-    """Episode index. Shape: (E,) int64."""
-    steps: torch.Tensor
-    """Episode length, steps. Shape: (E,) int64."""
-    path_cost: torch.Tensor
-    """Episode path cost, m. Shape: (E,)."""
-    stability: torch.Tensor
-    """Episode formation stability score in (0, 1]. Shape: (E,)."""
-    min_clearance: torch.Tensor
-    """Episode minimum clearance, m. Shape: (E,)."""
-    term_sums: torch.Tensor
-    """Episode sums of the reward terms per UAV. Shape: (E, N, 4)."""
-    reached: torch.Tensor
-    """UAVs within reach_radius at the last step. Shape: (E, N) bool."""
+StepResult = kernels.Outcome
+"""One step's outcome (a NamedTuple of tensors, fields documented in :class:`kernels.Outcome`)."""
 
 
 def step_params(env: EnvConfig, reward: RewardConfig) -> StepParams:
@@ -268,7 +238,7 @@ class ForestSim:
         self._end_episodes(before, after)
         if self.auto_reset:
             self._next_episode += int(outcome.done.sum())
-        return StepResult(**outcome._asdict())
+        return outcome
 
     def _end_episodes(self, before: kernels.EpisodeState, after: kernels.EpisodeState) -> None:
         """Store the state after a step: replace the fields a step has always replaced, write the others in
