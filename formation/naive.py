@@ -87,8 +87,11 @@ class NaiveForestSim(ForestSim):
                      "finished"):
             getattr(before, name).copy_(getattr(after, name))
         result = StepResult(**{k: kernels.env_first(v) for k, v in outcome._asdict().items()})
-        if self.auto_reset:
-            self._auto_reset(result.done)
+        if self.auto_reset:  # the i-th finished env takes the next episode index plus i, as ForestSim.step does
+            env_ids = result.done.nonzero().squeeze(-1)
+            if len(env_ids):
+                self._start(env_ids, self._next_episode + torch.arange(len(env_ids), device=self.device))
+                self._next_episode += len(env_ids)
         cfg = self.env_cfg
         obs = observe(st.pos, st.vel, st.targets, st.trees, st.leader, self.offsets, cfg.obs_trees, self.select,
                       cfg.sense_radius, cfg.normalize_dir)

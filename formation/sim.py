@@ -220,18 +220,14 @@ class ForestSim:
         """Fly every UAV with ``actions`` (E, N, 3) m/s (clipped here), end and reset finished episodes.
 
         One call of :func:`kernels.sim_step`; the finished envs restart (with ``auto_reset``) from layouts
-        sampled ahead, the i-th finished env (in env order) taking the next episode index plus i, as
-        :meth:`_auto_reset` would.
+        sampled ahead, the i-th finished env (in env order) taking the next episode index plus i.
         """
         st = self.state
         layouts, slot0 = None, 0
         if self.auto_reset:
             layouts, slot0 = self._layouts.window(self.split, self.seed, self._next_episode, self.num_envs)
-        before = kernels.EpisodeState(
-            pos=st.pos, vel=st.vel, targets=st.targets, trees=st.trees, leader=st.leader,
-            leader_target=st.leader_target, step=st.step, episode=st.episode, tree_idx=st.tree_idx,
-            path_cost=st.path_cost, stability_sum=st.stability_sum, min_clearance=st.min_clearance,
-            term_sums=st.term_sums, finished=self.finished)
+        # kernels.EpisodeState is SimState plus ``finished``, field for field (a NamedTuple the graph can take)
+        before = kernels.EpisodeState(**{f.name: getattr(st, f.name) for f in fields(st)}, finished=self.finished)
         scalars = torch.tensor([slot0, self._next_episode], dtype=torch.int64, device=self.device)
         after, self.obs, outcome = self._step(before, actions, self.offsets, self.watched, layouts, scalars[0],
                                               scalars[1], self.params, self._obs_params, self.env_cfg.max_steps)
@@ -251,13 +247,6 @@ class ForestSim:
             old, new = getattr(before, name), getattr(after, name)
             if new.untyped_storage().data_ptr() != old.untyped_storage().data_ptr():  # else unchanged: old itself
                 old.copy_(new)
-
-    def _auto_reset(self, done: torch.Tensor) -> None:
-        env_ids = done.nonzero().squeeze(-1)
-        if len(env_ids):
-            episodes = self._next_episode + torch.arange(len(env_ids), device=self.device)
-            self._next_episode += len(env_ids)
-            self._start(env_ids, episodes)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """A copy of the state (for tests and logging)."""
