@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/python runners/run.py experiment=ours
+	$(BIN)/python runners/run.py experiment=paper
 
 test: $(STAMP)
 	$(BIN)/ruff check .
