@@ -14,6 +14,8 @@ defaults:
 controller: apf
 # a finished training run dir whose policies controller=ppo flies (path)
 run: null
+# allow writing into a hydra.run.dir that already holds results (they are replaced) (ours)
+overwrite: false
 
 hydra:
   run:

@@ -63,7 +63,8 @@ def run_episodes(cfg: Config, make_pilots: PilotsFactory, hook: EpisodeHook | No
         count = min(ev.batch_size, ev.episodes - first)
         if sim is None or sim.num_envs != count:
             sim = make_sim(cfg, count)
-        sim.reset(episodes=torch.arange(first, first + count, device=sim.device))
+        with torch.inference_mode():  # a reused sim holds the inference tensors of the last batch's steps
+            sim.reset(episodes=torch.arange(first, first + count, device=sim.device))
         pilots = make_pilots(sim)
         hook.start_batch(sim, pilots)
         batch: list[dict] = []

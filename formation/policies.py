@@ -51,8 +51,10 @@ def save_policy(policy: dict, path: str | Path) -> None:
     os.replace(tmp, path)
 
 
-def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 3) -> dict:
-    """Read a policy file safely (``weights_only=True``) and check it fits ``obs_dim`` and ``action_dim``."""
+def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 3, num_uavs: int | None = None
+                ) -> dict:
+    """Read a policy file safely (``weights_only=True``) and check it fits ``obs_dim`` and ``action_dim``, and,
+    where the file records the formation it was trained in (``num_uavs``), that it is ``num_uavs``."""
     path = Path(path)
     if not path.is_file():
         raise PolicyError(f"policy file {path} does not exist")
@@ -68,6 +70,9 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
         raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {obs_dim}")
     if got_act != action_dim:
         raise PolicyError(f"policy file {path} outputs {got_act} actions, the task takes {action_dim}")
+    trained_with = policy.get("num_uavs")
+    if num_uavs is not None and trained_with is not None and trained_with != num_uavs:
+        raise PolicyError(f"policy file {path} was trained with {trained_with} UAVs, the task has {num_uavs}")
     return policy
 
 

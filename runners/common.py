@@ -51,6 +51,8 @@ class EvaluateConfig(Config):
     """Who flies every UAV: apf, ppo (a trained run's policies, needs ``run``) or hover."""
     run: str | None = None
     """A finished training run dir, for controller=ppo."""
+    overwrite: bool = False
+    """Allow writing into a run dir that already holds results (they are replaced)."""
 
 
 SCHEMAS = {"env": EnvConfig, "reward": RewardConfig, "heuristic": HeuristicConfig, "apf": APFConfig,
@@ -152,7 +154,7 @@ def precheck(config_name: str, argv: list[str], extra_check: Callable[[Config], 
     try:
         jobs = _job_overrides(argv)
     except Exception as err:  # noqa: BLE001 - Hydra's parser raises its own types
-        fail(describe_error(err))
+        fail(f"{_unparsable(argv)}{describe_error(err)}")
     for overrides in jobs:
         try:
             cfg = compose(config_name, overrides)
@@ -164,6 +166,18 @@ def precheck(config_name: str, argv: list[str], extra_check: Callable[[Config], 
             fail(f"{err.key}{'=' + value if value is not None else ''}: {str(err).split(': ', 1)[1]}")
         except Exception as err:  # noqa: BLE001 - composition errors come in many types
             fail(describe_error(err))
+
+
+def _unparsable(argv: list[str]) -> str:
+    """``'<override>: '`` for the first command-line override Hydra's grammar rejects (to name it), else ``''``."""
+    for arg in argv:
+        if arg.startswith("-"):
+            continue
+        try:
+            OverridesParser.create().parse_overrides([arg])
+        except Exception:  # noqa: BLE001 - Hydra's parser raises its own types
+            return f"{arg}: "
+    return ""
 
 
 def _value_of(key: str, overrides: list[str]) -> str | None:

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from formation.controllers import Hover, Pilots  # noqa: E402
 from formation.evaluate import PilotsFactory, run_episodes  # noqa: E402
 from formation.metrics import json_safe, summarize  # noqa: E402
 from formation.policies import PolicyError, load_policy  # noqa: E402
+from formation.rollouts import RolloutRecorder, RolloutWriter, World, run_metadata  # noqa: E402
 from runners import common  # noqa: E402
 
 
@@ -36,13 +38,28 @@ def run_policies(run_dir: Path, cfg: Config) -> dict[int, dict]:
                                  "stages): resume it first")
     obs_dim = 3 + 6 + 3 * cfg.env.obs_trees + 6
     files = {u: run_dir / "policies" / f"uav{u}.pt" for u in range(cfg.env.num_uavs)}
+    missing = [u for u in _trained_uavs(run_dir, cfg.env.num_uavs) if not files.get(u, Path()).is_file()]
+    if missing:
+        raise ConfigError("run", f"{run_dir} lacks the policy of UAV {missing[0]} ({run_dir / 'policies'}/"
+                                 f"uav{missing[0]}.pt), which the run trained")
     try:
-        policies = {u: load_policy(path, obs_dim) for u, path in files.items() if path.exists()}
+        policies = {u: load_policy(path, obs_dim, num_uavs=cfg.env.num_uavs) for u, path in files.items()
+                    if path.exists()}
     except PolicyError as err:
         raise ConfigError("run", str(err)) from err
     if not policies:
         raise ConfigError("run", f"{run_dir} holds no policies")
     return policies
+
+
+def _trained_uavs(run_dir: Path, num_uavs: int) -> list[int]:
+    """The UAVs the run's stage plan (``run.json``) trained; every one must have its policy file."""
+    try:
+        stages = json.loads((run_dir / "run.json").read_text())["stages"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    uavs = {s["uav"] for s in stages}
+    return list(range(num_uavs)) if -1 in uavs else sorted(uavs)
 
 
 def run_env(run_dir: Path, cfg: Config, overrides: list[str]) -> Config:
@@ -99,18 +116,33 @@ def format_table(metrics: dict, title: str) -> str:
 
 
 def write_results(out_dir: Path, rows: list[dict], metrics: dict) -> None:
+    """``episodes.jsonl`` then ``metrics.json``, each atomically (temporary name, then rename)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
-    with open(out_dir / "episodes.jsonl", "w") as f:
+    tmp = out_dir / "episodes.jsonl.tmp"
+    with open(tmp, "w") as f:
         for r in rows:
             f.write(json.dumps(json_safe(r)) + "\n")
+    os.replace(tmp, out_dir / "episodes.jsonl")
+    tmp = out_dir / "metrics.json.tmp"
+    tmp.write_text(json.dumps(json_safe(metrics), indent=2) + "\n")
+    os.replace(tmp, out_dir / "metrics.json")
 
 
-def evaluate(cfg: Config, controller: str, run_dir: Path | None = None) -> tuple[list[dict], dict]:
-    """Run the evaluation of ``controller`` and return its rows and metrics."""
+def run_logged(cfg: Config, factory: PilotsFactory, out_dir: Path | None, config_yaml: str = "") -> list[dict]:
+    """``run_episodes``, and with ``eval.rollouts`` every episode into ``out_dir``'s rollouts.mcap and .rrd."""
+    if not cfg.eval.rollouts or out_dir is None:
+        return run_episodes(cfg, factory)
+    meta = run_metadata(config_yaml, common.git_commit())
+    with RolloutWriter(out_dir, World.from_env(cfg.env), meta) as writer:
+        return run_episodes(cfg, factory, RolloutRecorder(writer, cfg.eval.seed, cfg.eval.split))
+
+
+def evaluate(cfg: Config, controller: str, run_dir: Path | None = None, out_dir: Path | None = None,
+             config_yaml: str = "") -> tuple[list[dict], dict]:
+    """Run the evaluation of ``controller`` and return its rows and metrics (rollout logs into ``out_dir``)."""
     if cfg.sim.threads:
         torch.set_num_threads(cfg.sim.threads)
-    rows = run_episodes(cfg, pilots_for(cfg, controller, run_dir))
+    rows = run_logged(cfg, pilots_for(cfg, controller, run_dir), out_dir, config_yaml)
     metrics = summarize(rows, cfg.eval.seed, cfg.env.dt)
     metrics.update(controller=controller, split=cfg.eval.split)
     return rows, metrics
@@ -128,11 +160,17 @@ def task(dcfg: DictConfig) -> dict:
         del factory_check
     except ConfigError as err:
         common.fail(str(err))
-    rows, metrics = evaluate(cfg, cfg.controller, run_dir)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
+    held = [name for name in ("metrics.json", STATE_FILE) if (out_dir / name).exists()]
+    if held and not cfg.overwrite:
+        common.fail(f"{out_dir} already holds results ({held[0]}): pass overwrite=true to replace them, or give "
+                    "another hydra.run.dir=")
+    rows, metrics = evaluate(cfg, cfg.controller, run_dir, out_dir, OmegaConf.to_yaml(dcfg, resolve=True))
     metrics["git_commit"] = common.git_commit()
     write_results(out_dir, rows, metrics)
-    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(dcfg, resolve=True))
+    tmp = out_dir / "config.yaml.tmp"
+    tmp.write_text(OmegaConf.to_yaml(dcfg, resolve=True))
+    os.replace(tmp, out_dir / "config.yaml")
     print(format_table(metrics, f"{cfg.controller} on {cfg.eval.episodes} episodes -> {out_dir}"))
     return metrics
 

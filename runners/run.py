@@ -7,7 +7,7 @@
 
 from __future__ import annotations
 
-import json
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -18,13 +18,13 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from formation.chain import STATE_FILE, ChainTrainer, RunError, describe, make_frozen_pilots  # noqa: E402
+from formation.chain import STATE_FILE, ChainTrainer, RunError, describe, make_frozen_pilots, write_json  # noqa: E402
 from formation.config import ConfigError, TrainConfig  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
 from formation.metrics import summarize  # noqa: E402
 from formation.policies import PolicyError  # noqa: E402
 from runners import common  # noqa: E402
-from runners.evaluate import format_table, pilots_for, write_results  # noqa: E402
+from runners.evaluate import format_table, pilots_for, run_logged, write_results  # noqa: E402
 
 RUN_FILES = ("stages", "policies", "export", "eval", STATE_FILE, "train.jsonl", "run.json", "config.yaml")
 IGNORED_ON_RESUME = ("resume", "overwrite")
@@ -49,10 +49,12 @@ def prepare_run_dir(run_dir: Path, cfg: TrainConfig, dcfg: DictConfig) -> None:
             path = run_dir / name
             shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(dcfg, resolve=True))
+    tmp = run_dir / "config.yaml.tmp"
+    tmp.write_text(OmegaConf.to_yaml(dcfg, resolve=True))
+    os.replace(tmp, run_dir / "config.yaml")
     meta = {"git_commit": common.git_commit(), "command": sys.argv, "seed": cfg.seed,
             "overrides": list(HydraConfig.get().overrides.task), "torch": torch.__version__, **describe(cfg)}
-    (run_dir / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
+    write_json(run_dir / "run.json", meta)
 
 
 def _differences(a, b, prefix: str = "") -> list[str]:
@@ -84,7 +86,7 @@ def final_evaluation(cfg: TrainConfig, run_dir: Path, policies: dict[int, dict])
     """The trained policies and the APF on the same evaluation episodes; both metrics.json under eval/."""
     results = {}
     for name, factory in (("ppo", make_frozen_pilots(cfg, policies)), ("apf", pilots_for(cfg, "apf"))):
-        rows = run_episodes(cfg, factory)
+        rows = run_logged(cfg, factory, run_dir / "eval" / name, OmegaConf.to_yaml(cfg))
         metrics = summarize(rows, cfg.eval.seed, cfg.env.dt) | {"controller": name, "split": cfg.eval.split,
                                                                "git_commit": common.git_commit()}
         write_results(run_dir / "eval" / name, rows, metrics)

@@ -13,3 +13,5 @@ split: eval
 batch_size: 1000
 # show a progress bar, bool
 progress: true
+# write every episode to rollouts.mcap and rollouts.rrd in the run dir, bool (ours; docs/rollout-format.md)
+rollouts: true

@@ -13,3 +13,5 @@ split: train
 batch_size: 300
 # show a progress bar, bool
 progress: false
+# no rollout logs for tuning sweeps, bool
+rollouts: false

@@ -1,0 +1,933 @@
+"""Rollout logs: every evaluation episode to an MCAP file (Foxglove) and a Rerun recording (.rrd).
+
+The field-by-field contract of both files is ``docs/rollout-format.md``. Pieces:
+
+- :class:`World` (the constants of the task) and :class:`Episode` (one episode as numpy arrays, steps 0 .. S);
+- :class:`McapWriter` and :class:`RrdWriter` turn episodes into the two files; :class:`RolloutWriter` holds
+  both, writes under temporary names and renames them when finished (a killed run leaves only ``*.part``);
+- :class:`RolloutRecorder` is the :class:`formation.evaluate.EpisodeHook` that buffers the steps of a batch
+  as tensors and hands whole episodes to the writer at the end of the batch;
+- :func:`read_mcap` rebuilds episodes from an MCAP file alone (``runners/replay.py --from-mcap``).
+
+Speed: an evaluation of 1000 episodes writes about 275 k steps. The ``/uav/state`` and per-step ``/scene``
+JSON messages are rendered in bulk with numpy: every number gets a fixed-width field padded with spaces
+(valid JSON whitespace), so all messages of a kind share one byte template whose holes are filled at once.
+Messages holding a value that does not fit its field (or a NaN) fall back to :func:`json.dumps`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import sys
+import zlib
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+import torch
+import zstandard
+
+from formation.config import EnvConfig
+from formation.kernels import CAUSES
+
+TOPICS = ("/episode/start", "/uav/state", "/episode/end", "/scene")
+"""MCAP topics, the contract of docs/rollout-format.md."""
+TERMS = ("R_obs", "R_pc", "R_fc", "R_vs")
+"""Reward terms per UAV, in the order of ``kernels.Outcome.terms``."""
+MCAP_NAME, RRD_NAME = "rollouts.mcap", "rollouts.rrd"
+PART = ".part"
+"""Suffix of a file being written; renamed away when the file is complete."""
+APP_ID = "formation-rollouts"
+"""Rerun application id of every recording (blueprints are matched to it)."""
+EPISODE_GAP_S = 1.0
+"""Pause, s, between two episodes on the MCAP log-time axis (Foxglove plays one file as one timeline)."""
+TRAIL_EVERY = 3
+"""The .rrd trails keep every third step (and the last): at most 0.21 m apart, a third of the points."""
+PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+                    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], np.uint8)
+"""UAV colours (RGB), UAV i takes ``PALETTE[i % 10]`` in both files."""
+
+
+def uav_colors(num_uavs: int) -> np.ndarray:
+    """Fixed colour per UAV, (N, 3) uint8."""
+    return PALETTE[np.arange(num_uavs) % len(PALETTE)]
+
+
+def episode_path(episode: int) -> str:
+    """Rerun entity path of an episode's root, e.g. ``/episodes/0042``."""
+    return f"/episodes/{episode:04d}"
+
+
+# ---------------------------------------------------------------------------------------------- data
+@dataclass
+class World:
+    """Constants shared by every episode of a run (copied into each ``/episode/start``)."""
+
+    dt: float
+    """Time step, s."""
+    uav_radius: float
+    """UAV sphere radius, m."""
+    tree_radius: float
+    """Tree cylinder radius, m."""
+    tree_height: float
+    """Tree height, m (trees stand on z = 0)."""
+    reach_radius: float
+    """Arrival radius around a target, m."""
+    leader_speed: float
+    """Virtual leader speed, m/s."""
+    max_speed: float
+    """Action bound, m/s (per axis for ``box``, on the norm for ``ball``)."""
+    action_limit: str
+    """``box`` or ``ball``."""
+
+    @classmethod
+    def from_env(cls, env: EnvConfig) -> World:
+        return cls(dt=env.dt, uav_radius=env.uav_radius, tree_radius=env.tree_radius, tree_height=env.tree_height,
+                   reach_radius=env.reach_radius, leader_speed=env.leader_speed, max_speed=env.max_speed,
+                   action_limit=env.action_limit)
+
+
+@dataclass
+class Episode:
+    """One episode, steps 0 .. S (S = ``row["steps"]``, the last step). N UAVs, T real trees."""
+
+    episode: int
+    """Episode index (unique within a file)."""
+    seed: int
+    """Seed of the episode stream."""
+    split: str
+    """``eval`` or ``train``."""
+    trees: np.ndarray
+    """Tree axes (x, y), m. Shape: (T, 2)."""
+    targets: np.ndarray
+    """UAV targets, m. Shape: (N, 3)."""
+    offsets: np.ndarray
+    """Formation offsets from the centre (the virtual leader), m. Shape: (N, 3)."""
+    leader_target: np.ndarray
+    """Virtual leader target, m. Shape: (3,)."""
+    controllers: list[str]
+    """What flew each UAV (``apf``, ``policy``, ``hover``, ``external``). Length N."""
+    position: np.ndarray
+    """UAV positions, m; row 0 is the start. Shape: (S + 1, N, 3)."""
+    velocity: np.ndarray
+    """Executed velocity that produced each row's position, m/s; row 0 is zero. Shape: (S + 1, N, 3)."""
+    leader: np.ndarray
+    """Virtual leader position, m; row 0 is its start. Shape: (S + 1, 3)."""
+    terms: np.ndarray
+    """Reward terms R_obs, R_pc, R_fc, R_vs per UAV; row 0 is NaN (no step taken). Shape: (S + 1, N, 4)."""
+    cause: np.ndarray
+    """Collision cause code per UAV at each step (``kernels.CAUSES``); row 0 is 0. Shape: (S + 1, N) int."""
+    row: dict = field(default_factory=dict)
+    """The episode's row of episodes.jsonl (success, collision, path_cost, stability, steps, ...)."""
+    reached: np.ndarray | None = None
+    """UAVs within reach_radius of their targets at the last step. Shape: (N,) bool."""
+
+    @property
+    def steps(self) -> int:
+        """The last step index S."""
+        return len(self.position) - 1
+
+    @property
+    def desired(self) -> np.ndarray:
+        """Formation slots p_des = leader + offsets, m. Shape: (S + 1, N, 3)."""
+        return self.leader[:, None, :] + self.offsets[None]
+
+    @property
+    def stability(self) -> np.ndarray:
+        """Per-UAV stability 1 / (1 + |p - p_des|) at each step. Shape: (S + 1, N)."""
+        return 1.0 / (1.0 + np.linalg.norm(self.position - self.desired, axis=-1))
+
+
+def run_metadata(config_yaml: str, git_commit: str, command: list[str] | None = None) -> dict[str, str]:
+    """The ``run`` metadata record: resolved config (YAML), git commit, package versions, command line."""
+    versions = {}
+    for name in ("formation-ppo", "torch", "numpy", "mcap", "rerun-sdk", "rsl-rl-lib", "hydra-core"):
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return {"config": config_yaml, "git_commit": git_commit, "command": json.dumps(command or sys.argv),
+            "python": sys.version.split()[0], "packages": json.dumps(versions)}
+
+
+# ---------------------------------------------------------------------------------------------- fixed-width JSON
+_SPACE, _HOLE = 32, ord("#")
+
+
+_INT_DIGITS = 3
+"""Integer digits of a fixed-width number: |x| < 1000 (larger values take the slow path)."""
+
+
+def _tables(decimals: int) -> tuple[np.ndarray, np.ndarray]:
+    """Lookup tables of fixed-width number pieces: sign and integer part, right-aligned, (2 * 1000, 4) for the
+    index ``neg * 1000 + int_part``; the point and zero-padded decimals, (10**decimals, 1 + decimals)."""
+    limit = 10**_INT_DIGITS
+    ints = [f"{'-' if neg else ''}{i}".rjust(_INT_DIGITS + 1) for neg in (0, 1) for i in range(limit)]
+    fracs = ["." + str(i).zfill(decimals) for i in range(10**decimals)]
+    return (np.frombuffer("".join(ints).encode(), np.uint8).reshape(2 * limit, -1),
+            np.frombuffer("".join(fracs).encode(), np.uint8).reshape(10**decimals, decimals + 1))
+
+
+_TABLES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _fixed_float(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
+    """Numbers as fixed-width ASCII: ``values`` (M, K) -> bytes (M, K * (5 + decimals)), each number its sign
+    and integer part right-aligned in 4 characters, the point, its decimals; and the rows (M,) bool where some
+    value is not finite or not below 1000 in magnitude (those messages are rendered otherwise)."""
+    if decimals not in _TABLES:
+        ints, fracs = _tables(decimals)
+        _TABLES[decimals] = (ints.copy().view("<u4").ravel(), fracs)
+    ints, fracs = _TABLES[decimals]
+    scale = 10**decimals
+    q = np.rint(np.asarray(values, np.float64) * scale)
+    fits = np.abs(q) < 10**_INT_DIGITS * scale  # False for NaN and infinities too
+    bad = ~fits.all(axis=1)
+    if bad.any():
+        q = np.where(fits, q, 0.0)
+    qi = q.astype(np.int64)
+    ip, fr = np.divmod(np.abs(qi), scale)
+    ip += (qi < 0) * 10**_INT_DIGITS
+    m, k = qi.shape
+    out = np.empty((m, k, _INT_DIGITS + 2 + decimals), np.uint8)
+    out[..., : _INT_DIGITS + 1] = ints[ip][..., None].view(np.uint8)
+    out[..., _INT_DIGITS + 1:] = fracs[fr]
+    return out.reshape(m, -1), bad
+
+
+def _fixed_int(values: np.ndarray, digits: int) -> np.ndarray:
+    """Non-negative integers (M, K) as right-aligned ASCII of ``digits`` characters: bytes (M, K * digits)."""
+    a = np.asarray(values, np.int64)
+    d = (a[..., None] // (10 ** np.arange(digits - 1, -1, -1, dtype=np.int64))) % 10
+    lead = np.cumsum(d != 0, axis=-1) == 0
+    lead[..., -1] = False
+    return np.where(lead, _SPACE, d + 48).astype(np.uint8).reshape(len(a), -1)
+
+
+def _table(words: list[str]) -> np.ndarray:
+    """Right-aligned fixed-width JSON literals as a lookup table, (len(words), W) uint8."""
+    width = max(len(w) for w in words)
+    return np.frombuffer("".join(w.rjust(width) for w in words).encode(), np.uint8).reshape(len(words), width)
+
+
+_BOOL = _table(["false", "true"])
+_CAUSE = _table([json.dumps(c) for c in CAUSES])
+
+
+class _Template:
+    """A JSON message with fixed-width holes (runs of ``#``), filled for M messages at once.
+
+    ``blocks`` lists the holes in text order as (outer, inner, width): a grid of outer x inner numbers of
+    ``width`` characters at regular spacing (e.g. N UAVs x 3 axes). Each block is filled through one strided
+    view, which is much faster than scattering single bytes.
+    """
+
+    def __init__(self, text: str, blocks: list[tuple[int, int, int]]):
+        self.bytes = np.frombuffer(text.encode(), np.uint8)
+        hole = np.concatenate([[False], self.bytes == _HOLE, [False]])
+        starts = np.flatnonzero(~hole[:-1] & hole[1:])
+        ends = np.flatnonzero(hole[:-1] & ~hole[1:])
+        self.blocks: list[tuple[int, int, int, int, int, int]] = []
+        at = 0
+        for outer, inner, width in blocks:
+            run = starts[at:at + outer * inner].reshape(outer, inner)
+            if not (ends[at:at + outer * inner] - starts[at:at + outer * inner] == width).all():
+                raise ValueError("template holes do not match their blocks")
+            si = int(run[0, 1] - run[0, 0]) if inner > 1 else 0
+            so = int(run[1, 0] - run[0, 0]) if outer > 1 else 0
+            if not (run == run[0, 0] + so * np.arange(outer)[:, None] + si * np.arange(inner)).all():
+                raise ValueError("template holes are not evenly spaced")
+            self.blocks.append((int(run[0, 0]), outer, inner, width, so, si))
+            at += outer * inner
+        if at != len(starts):
+            raise ValueError("template has holes outside its blocks")
+
+    def fill(self, pieces: list[np.ndarray]) -> list[bytes]:
+        """``pieces[b]`` (M, outer * inner * width) uint8 for block b -> M messages."""
+        m, size = len(pieces[0]), len(self.bytes)
+        out = np.empty((m, size), np.uint8)
+        out[:] = self.bytes
+        for (base, outer, inner, width, so, si), piece in zip(self.blocks, pieces, strict=True):
+            view = np.lib.stride_tricks.as_strided(out[:, base:], shape=(m, outer, inner, width),
+                                                   strides=(size, so, si, 1))
+            view[...] = piece.reshape(m, outer, inner, width)
+        buf = out.tobytes()
+        return [buf[i * size:(i + 1) * size] for i in range(m)]
+
+
+def _h(width: int) -> str:
+    return "#" * width
+
+
+def _vecs(count: int, dim: int, number: str) -> str:
+    inner = "[" + ",".join([number] * dim) + "]"
+    return "[" + ",".join([inner] * count) + "]"
+
+
+# decimals of the numbers of /uav/state: positions and velocities to 1 mm (/s), rewards to 1e-4, time to 1 ms
+_POS, _VEL, _REW, _TIME = 3, 3, 4, 3
+_EP_DIGITS, _STEP_DIGITS, _NS_DIGITS = 9, 6, 9
+
+
+def _w(decimals: int) -> str:
+    """The template of one fixed-width number (sign and integer part, point, decimals)."""
+    return "#" * (_INT_DIGITS + 2 + decimals)
+
+
+def _nw(decimals: int) -> int:
+    return _INT_DIGITS + 2 + decimals
+
+
+def _state_template(n: int) -> _Template:
+    p, v, r = _w(_POS), _w(_VEL), _w(_REW)
+    pw, vw, rw = _nw(_POS), _nw(_VEL), _nw(_REW)
+    return _Template(
+        f'{{"episode":{_h(_EP_DIGITS)},"step":{_h(_STEP_DIGITS)},"time":{_w(_TIME)},'
+        f'"position":{_vecs(n, 3, p)},"velocity":{_vecs(n, 3, v)},"desired":{_vecs(n, 3, p)},'
+        f'"leader":[{",".join([p] * 3)}],"reward":[{",".join([r] * n)}],"terms":{_vecs(n, 4, r)},'
+        f'"collided":[{",".join([_h(_BOOL.shape[1])] * n)}],"cause":[{",".join([_h(_CAUSE.shape[1])] * n)}]}}',
+        [(1, 1, _EP_DIGITS), (1, 1, _STEP_DIGITS), (1, 1, _nw(_TIME)), (n, 3, pw), (n, 3, vw), (n, 3, pw),
+         (1, 3, pw), (1, n, rw), (n, 4, rw), (1, n, _BOOL.shape[1]), (1, n, _CAUSE.shape[1])])
+
+
+def _pose(x: str, y: str, z: str) -> str:
+    return f'{{"position":{{"x":{x},"y":{y},"z":{z}}},"orientation":{{"x":0,"y":0,"z":0,"w":1}}}}'
+
+
+def _color(rgb: np.ndarray, alpha: float = 1.0) -> str:
+    r, g, b = (float(c) / 255.0 for c in rgb)  # fixed width, so that every sphere has the same length
+    return f'{{"r":{r:.3f},"g":{g:.3f},"b":{b:.3f},"a":{alpha:.3f}}}'
+
+
+def _entity(stamp: str, ident: str, spheres: str = "", cylinders: str = "") -> str:
+    return (f'{{"timestamp":{stamp},"frame_id":"world","id":"{ident}","lifetime":{{"sec":0,"nsec":0}},'
+            f'"frame_locked":false,"metadata":[],"arrows":[],"cubes":[],"spheres":[{spheres}],'
+            f'"cylinders":[{cylinders}],"lines":[],"triangles":[],"texts":[],"models":[]}}')
+
+
+def _scene_template(n: int, uav_radius: float) -> _Template:
+    p, size = _w(_POS), 2 * uav_radius
+    spheres = ",".join(f'{{"pose":{_pose(p, p, p)},"size":{{"x":{size},"y":{size},"z":{size}}},'
+                       f'"color":{_color(c)}}}' for c in uav_colors(n))
+    stamp = f'{{"sec":{_h(_NS_DIGITS + 1)},"nsec":{_h(_NS_DIGITS)}}}'
+    return _Template(f'{{"deletions":[],"entities":[{_entity(stamp, "uavs", spheres=spheres)}]}}',
+                     [(1, 1, _NS_DIGITS + 1), (1, 1, _NS_DIGITS), (n, 3, _nw(_POS))])
+
+
+def _stamp(ns: int) -> dict:
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _round(x: np.ndarray, decimals: int = 3) -> list:
+    """Rounded nested lists for json.dumps; NaN and infinities become None (null)."""
+    a = np.round(np.asarray(x, np.float64), decimals)
+    return a.tolist() if np.isfinite(a).all() else _nan_to_none(a.tolist())
+
+
+def _nan_to_none(x):
+    if isinstance(x, list):
+        return [_nan_to_none(v) for v in x]
+    return x if x == x and x not in (float("inf"), float("-inf")) else None
+
+
+# ---------------------------------------------------------------------------------------------- MCAP
+def _schema(title: str, properties: dict, required: list[str] | None = None) -> bytes:
+    return json.dumps({"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "type": "object",
+                       "properties": properties, "required": required or list(properties)}).encode()
+
+
+_NUM, _INT, _BOOLT, _STR = {"type": "number"}, {"type": "integer"}, {"type": "boolean"}, {"type": "string"}
+_NUMN = {"type": ["number", "null"]}
+
+
+def _arr(item: dict, length: int | None = None) -> dict:
+    out: dict = {"type": "array", "items": item}
+    if length is not None:
+        out.update(minItems=length, maxItems=length)
+    return out
+
+
+_VEC3 = _arr(_NUMN, 3)
+START_SCHEMA = _schema("formation.EpisodeStart", {
+    "episode": _INT, "seed": _INT, "split": _STR, "dt": _NUM, "uav_radius": _NUM, "tree_radius": _NUM,
+    "reach_radius": _NUM, "num_trees": _INT, "trees": _arr(_arr(_NUM, 2)), "tree_height": _NUM,
+    "starts": _arr(_VEC3), "targets": _arr(_VEC3), "offsets": _arr(_VEC3), "leader_start": _VEC3,
+    "leader_target": _VEC3, "leader_speed": _NUM, "action_limit": _arr(_NUM, 3), "action_limit_kind": _STR,
+    "controllers": _arr(_STR)})
+STATE_SCHEMA = _schema("formation.UavState", {
+    "episode": _INT, "step": _INT, "time": _NUM, "position": _arr(_VEC3), "velocity": _arr(_VEC3),
+    "desired": _arr(_VEC3), "leader": _VEC3, "reward": {"type": ["array", "null"], "items": _NUMN},
+    "terms": {"type": ["array", "null"], "items": _arr(_NUMN, 4)}, "collided": _arr(_BOOLT),
+    "cause": _arr({"enum": list(CAUSES)})})
+END_SCHEMA = _schema("formation.EpisodeEnd", {
+    "episode": _INT, "steps": _INT, "success": _BOOLT, "collision": {"enum": list(CAUSES)}, "timeout": _BOOLT,
+    "path_cost": _NUMN, "stability": _NUMN, "min_clearance": _NUMN, "reached": _arr(_BOOLT),
+    "reached_count": _INT, "seed": _INT, "split": _STR})
+_TIME_T = {"type": "object", "properties": {"sec": _INT, "nsec": _INT}}
+_XYZ = {"type": "object", "properties": {"x": _NUM, "y": _NUM, "z": _NUM}}
+_POSE = {"type": "object", "properties": {"position": _XYZ, "orientation": {
+    "type": "object", "properties": {k: _NUM for k in "xyzw"}}}}
+_RGBA = {"type": "object", "properties": {k: _NUM for k in "rgba"}}
+SCENE_SCHEMA = _schema("foxglove.SceneUpdate", {
+    "deletions": _arr({"type": "object", "properties": {"timestamp": _TIME_T, "type": _INT, "id": _STR}}),
+    "entities": _arr({"type": "object", "properties": {
+        "timestamp": _TIME_T, "frame_id": _STR, "id": _STR, "lifetime": _TIME_T, "frame_locked": _BOOLT,
+        "metadata": _arr({"type": "object"}), "arrows": _arr({"type": "object"}), "cubes": _arr({"type": "object"}),
+        "spheres": _arr({"type": "object", "properties": {"pose": _POSE, "size": _XYZ, "color": _RGBA}}),
+        "cylinders": _arr({"type": "object", "properties": {"pose": _POSE, "size": _XYZ, "bottom_scale": _NUM,
+                                                            "top_scale": _NUM, "color": _RGBA}}),
+        "lines": _arr({"type": "object"}), "triangles": _arr({"type": "object"}), "texts": _arr({"type": "object"}),
+        "models": _arr({"type": "object"})}})})
+
+
+ZSTD_LEVEL = 1
+"""zstd level of the MCAP chunks (1 compresses these fixed-width messages better than 3, and faster)."""
+CHUNK_BYTES = 4 << 20
+"""Uncompressed size of an MCAP chunk, bytes (larger chunks compress a little better)."""
+_MESSAGE_HEADER = struct.Struct("<BQHIQQ")
+"""An MCAP message record's opcode, length, channel id, sequence, log time and publish time."""
+
+
+class _BulkIndex:
+    """An MCAP MessageIndex record whose entries are written as one numpy buffer."""
+
+    def __init__(self, channel_id: int, records: list[tuple[int, int]]):
+        self.channel_id, self.records = channel_id, records
+
+    def write(self, stream) -> None:
+        from mcap.opcode import Opcode
+
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(self.records) * 16)
+        stream.write(np.asarray(self.records, dtype="<u8").tobytes())
+        stream.finish_record()
+
+
+class McapWriter:
+    """Writes episodes to one MCAP file (zstd chunks, JSON messages with JSON schemas).
+
+    Log times: episode k's step t is at ``t0_k + t * dt``, where ``t0_k`` follows the end of the previous
+    episode written by ``EPISODE_GAP_S``, so the episodes play one after the other in Foxglove.
+    """
+
+    def __init__(self, path: Path, world: World, metadata: dict[str, str] | None = None):
+        from mcap.well_known import MessageEncoding, SchemaEncoding
+        from mcap.writer import CompressionType, Writer
+
+        self.path, self.world = Path(path), world
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="formation-ppo rollouts")
+        self._channels = {}
+        for topic, name, schema in (("/episode/start", "formation.EpisodeStart", START_SCHEMA),
+                                    ("/uav/state", "formation.UavState", STATE_SCHEMA),
+                                    ("/episode/end", "formation.EpisodeEnd", END_SCHEMA),
+                                    ("/scene", "foxglove.SceneUpdate", SCENE_SCHEMA)):
+            sid = self._writer.register_schema(name, SchemaEncoding.JSONSchema, schema)
+            self._channels[topic] = self._writer.register_channel(topic, MessageEncoding.JSON, sid)
+        if metadata:
+            self._writer.add_metadata("run", metadata)
+        self._dt_ns = round(world.dt * 1e9)
+        self._pending: list[tuple[int, int, bytes]] = []
+        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        self._pending_bytes = 0
+        self._clock = 0
+        self._seq = 0
+        self._templates: dict[int, tuple[_Template, _Template]] = {}
+        self.episodes: list[int] = []
+
+    def _add(self, topic: str, ns: int, data: bytes) -> None:
+        self._pending.append((self._channels[topic], ns, data))
+        self._pending_bytes += len(data) + 31
+        if self._pending_bytes >= CHUNK_BYTES:
+            self._flush_chunk()
+
+    def _flush_chunk(self) -> None:
+        """Write the pending messages as one zstd chunk with its message indexes.
+
+        ``Writer.add_message`` costs about 8 us a message in Python (records written field by field). Here the
+        message records are packed with one ``struct`` call each, the message indexes as numpy bytes, and the
+        chunk is compressed at zstd level 1 (smaller and faster than the Writer's level 3 on these messages).
+        The chunk, its indexes and the statistics go through the Writer's private record builder, stream and
+        summary lists (mcap 1.6.x, pinned in pyproject.toml), so ``finish()`` writes a normal summary; the
+        tests read every file back with CRC checks.
+        """
+        if not self._pending:
+            return
+        from mcap.records import Chunk, ChunkIndex
+
+        w = self._writer
+        stats, builder, stream = w._Writer__statistics, w._Writer__record_builder, w._Writer__stream
+        parts, index, offset = [], {}, 0
+        pack, seq = _MESSAGE_HEADER.pack, self._seq
+        for channel, ns, data in self._pending:
+            parts.append(pack(5, 22 + len(data), channel, seq, ns, ns))
+            parts.append(data)
+            index.setdefault(channel, []).append((ns, offset))
+            offset += 31 + len(data)
+            seq += 1
+        raw = b"".join(parts)
+        packed = self._zstd.compress(raw)
+        times = [ns for _, ns, _ in self._pending]
+        first, last = min(times), max(times)
+        chunk = Chunk(compression="zstd", data=packed, message_start_time=first, message_end_time=last,
+                      uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
+        w._Writer__flush()
+        start = stream.tell()
+        chunk.write(builder)
+        length = builder.count
+        entry = ChunkIndex(message_start_time=first, message_end_time=last, chunk_start_offset=start,
+                           chunk_length=length, message_index_offsets={}, message_index_length=0, compression="zstd",
+                           compressed_size=len(packed), uncompressed_size=len(raw))
+        for channel, entries in index.items():
+            entry.message_index_offsets[channel] = start + builder.count
+            _BulkIndex(channel, entries).write(builder)
+            stats.channel_message_counts[channel] += len(entries)
+        entry.message_index_length = builder.count - length
+        w._Writer__flush()
+        w._Writer__chunk_indices.append(entry)
+        if stats.message_count == 0:
+            stats.message_start_time = first
+        stats.message_start_time = min(stats.message_start_time, first)
+        stats.message_end_time = max(stats.message_end_time, last)
+        stats.message_count += len(self._pending)
+        stats.chunk_count += 1
+        self._seq = seq
+        self._pending, self._pending_bytes = [], 0
+
+    def write(self, episodes: list[Episode]) -> None:
+        """Append episodes (in the given order) to the file."""
+        for group in _groups(episodes, 4096):
+            self._write_group(group)
+
+    def _write_group(self, episodes: list[Episode]) -> None:
+        n = episodes[0].position.shape[1]
+        if n not in self._templates:
+            self._templates[n] = (_state_template(n), _scene_template(n, self.world.uav_radius))
+        state_t, scene_t = self._templates[n]
+        t0 = []
+        for ep in episodes:
+            t0.append(self._clock)
+            self._clock += (ep.steps + 1) * self._dt_ns + round(EPISODE_GAP_S * 1e9)
+        states, scenes = self._render_steps(episodes, t0, state_t, scene_t)
+        at = 0
+        for ep, start in zip(episodes, t0, strict=True):
+            self._add("/episode/start", start, json.dumps(self._start_message(ep)).encode())
+            self._add("/scene", start, json.dumps(self._static_scene(ep, start)).encode())
+            self._add("/uav/state", start, json.dumps(_state_dict(ep, 0, self.world.dt)).encode())
+            for t in range(1, ep.steps + 1):
+                ns = start + t * self._dt_ns
+                self._add("/uav/state", ns, states[at])
+                self._add("/scene", ns, scenes[at])
+                at += 1
+            self._add("/episode/end", start + ep.steps * self._dt_ns, json.dumps(_end_message(ep)).encode())
+            self.episodes.append(ep.episode)
+
+    def _render_steps(self, episodes: list[Episode], t0: list[int], state_t: _Template, scene_t: _Template
+                      ) -> tuple[list[bytes], list[bytes]]:
+        """The /uav/state and /scene messages of steps 1 .. S of every episode, in order."""
+        counts = [ep.steps for ep in episodes]
+        if sum(counts) == 0:
+            return [], []
+        m = sum(counts)
+        ep_idx = np.repeat(np.array([ep.episode for ep in episodes], np.int64), counts)
+        step = np.concatenate([np.arange(1, c + 1) for c in counts])
+        start = np.repeat(np.array(t0, np.int64), counts)
+        pos = np.concatenate([ep.position[1:] for ep in episodes]).reshape(m, -1)
+        vel = np.concatenate([ep.velocity[1:] for ep in episodes]).reshape(m, -1)
+        lead = np.concatenate([ep.leader[1:] for ep in episodes])
+        des = np.concatenate([ep.desired[1:] for ep in episodes]).reshape(m, -1)
+        terms = np.concatenate([ep.terms[1:] for ep in episodes])
+        cause = np.concatenate([ep.cause[1:] for ep in episodes])
+        f_time, b0 = _fixed_float((step * self.world.dt)[:, None], _TIME)
+        f_pos, b1 = _fixed_float(pos, _POS)
+        f_vel, b2 = _fixed_float(vel, _VEL)
+        f_des, b3 = _fixed_float(des, _POS)
+        f_lead, b4 = _fixed_float(lead, _POS)
+        f_rew, b5 = _fixed_float(terms.sum(-1), _REW)
+        f_terms, b6 = _fixed_float(terms.reshape(m, -1), _REW)
+        states = state_t.fill([_fixed_int(ep_idx[:, None], _EP_DIGITS), _fixed_int(step[:, None], _STEP_DIGITS),
+                               f_time, f_pos, f_vel, f_des, f_lead, f_rew, f_terms,
+                               _BOOL[(cause != 0).astype(np.int64)].reshape(m, -1), _CAUSE[cause].reshape(m, -1)])
+        ns = start + step * self._dt_ns
+        scenes = scene_t.fill([_fixed_int((ns // 1_000_000_000)[:, None], _NS_DIGITS + 1),
+                               _fixed_int((ns % 1_000_000_000)[:, None], _NS_DIGITS), f_pos])
+        bad = np.flatnonzero(b0 | b1 | b2 | b3 | b4 | b5 | b6 | (ep_idx >= 10**_EP_DIGITS))
+        if len(bad):
+            first = np.cumsum([0] + counts[:-1])
+            which = np.searchsorted(first, bad, side="right") - 1
+            for i, e in zip(bad.tolist(), which.tolist(), strict=True):
+                ep = episodes[e]
+                t = int(step[i])
+                states[i] = json.dumps(_state_dict(ep, t, self.world.dt)).encode()
+                scenes[i] = json.dumps(self._uav_scene(ep, t, int(ns[i]))).encode()
+        return states, scenes
+
+    def _start_message(self, ep: Episode) -> dict:
+        w = self.world
+        return {"episode": ep.episode, "seed": ep.seed, "split": ep.split, "dt": w.dt, "uav_radius": w.uav_radius,
+                "tree_radius": w.tree_radius, "reach_radius": w.reach_radius, "num_trees": len(ep.trees),
+                "trees": _round(ep.trees, 5), "tree_height": w.tree_height, "starts": _round(ep.position[0], 5),
+                "targets": _round(ep.targets, 5), "offsets": _round(ep.offsets, 5),
+                "leader_start": _round(ep.leader[0], 5), "leader_target": _round(ep.leader_target, 5),
+                "leader_speed": w.leader_speed, "action_limit": [w.max_speed] * 3, "action_limit_kind": w.action_limit,
+                "controllers": list(ep.controllers)}
+
+    def _static_scene(self, ep: Episode, ns: int) -> dict:
+        """Episode start: delete every entity of the previous episode, then draw trees and targets."""
+        w, stamp = self.world, _stamp(ns)
+        h, d = w.tree_height, 2 * w.tree_radius
+        trees = [{"pose": _pose_dict(x, y, h / 2), "size": {"x": d, "y": d, "z": h}, "bottom_scale": 1, "top_scale": 1,
+                  "color": {"r": 0.45, "g": 0.3, "b": 0.15, "a": 1}} for x, y in _round(ep.trees)]
+        colors = uav_colors(len(ep.targets)) / 255.0
+        r = 2 * w.reach_radius
+        targets = [{"pose": _pose_dict(*p), "size": {"x": r, "y": r, "z": r},
+                    "color": {"r": round(c[0], 3), "g": round(c[1], 3), "b": round(c[2], 3), "a": 0.35}}
+                   for p, c in zip(_round(ep.targets), colors.tolist(), strict=True)]
+        return {"deletions": [{"timestamp": stamp, "type": 1, "id": ""}],
+                "entities": [_entity_dict(stamp, "trees", cylinders=trees), _entity_dict(stamp, "targets", targets),
+                             self._uav_scene(ep, 0, ns)["entities"][0]]}
+
+    def _uav_scene(self, ep: Episode, t: int, ns: int) -> dict:
+        size = 2 * self.world.uav_radius
+        spheres = [{"pose": _pose_dict(*p), "size": {"x": size, "y": size, "z": size},
+                    "color": {"r": round(c[0], 3), "g": round(c[1], 3), "b": round(c[2], 3), "a": 1}}
+                   for p, c in zip(_round(ep.position[t]), (uav_colors(ep.position.shape[1]) / 255.0).tolist(),
+                                   strict=True)]
+        return {"deletions": [], "entities": [_entity_dict(_stamp(ns), "uavs", spheres)]}
+
+    def close(self) -> None:
+        self._flush_chunk()
+        self._writer.finish()
+        self._file.close()
+
+
+def _pose_dict(x, y, z) -> dict:
+    return {"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}
+
+
+def _entity_dict(stamp: dict, ident: str, spheres: list | None = None, cylinders: list | None = None) -> dict:
+    return {"timestamp": stamp, "frame_id": "world", "id": ident, "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": False, "metadata": [], "arrows": [], "cubes": [], "spheres": spheres or [],
+            "cylinders": cylinders or [], "lines": [], "triangles": [], "texts": [], "models": []}
+
+
+def _state_dict(ep: Episode, t: int, dt: float) -> dict:
+    """One /uav/state message as a dict (the slow path: step 0 and values the fixed widths cannot hold)."""
+    cause = ep.cause[t].tolist()
+    return {"episode": ep.episode, "step": t, "time": round(t * dt, 6), "position": _round(ep.position[t]),
+            "velocity": _round(ep.velocity[t]), "desired": _round(ep.desired[t]), "leader": _round(ep.leader[t]),
+            "reward": None if t == 0 else _round(ep.terms[t].sum(-1), _REW),
+            "terms": None if t == 0 else _round(ep.terms[t], _REW),
+            "collided": [c != 0 for c in cause], "cause": [CAUSES[c] for c in cause]}
+
+
+def _end_message(ep: Episode) -> dict:
+    """The /episode/end message: the episode's figures exactly as in its episodes.jsonl row."""
+    row = ep.row
+    reached = [bool(r) for r in ep.reached] if ep.reached is not None else []
+    return {"episode": ep.episode, "steps": int(row.get("steps", ep.steps)), "success": bool(row.get("success")),
+            "collision": row.get("collision", "none"), "timeout": bool(row.get("timeout", False)),
+            "path_cost": _finite(row.get("path_cost")), "stability": _finite(row.get("stability")),
+            "min_clearance": _finite(row.get("min_clearance")), "reached": reached,
+            "reached_count": int(row.get("reached", sum(reached))), "seed": ep.seed, "split": ep.split}
+
+
+def _finite(x):
+    return x if isinstance(x, int | float) and x == x and abs(x) != float("inf") else None
+
+
+def _groups(episodes: list[Episode], max_steps: int) -> list[list[Episode]]:
+    """Consecutive groups of episodes with at most about ``max_steps`` steps each (bounds the render memory)."""
+    groups, current, size = [], [], 0
+    for ep in episodes:
+        if current and size + ep.steps > max_steps:
+            groups.append(current)
+            current, size = [], 0
+        current.append(ep)
+        size += ep.steps
+    if current:
+        groups.append(current)
+    return groups
+
+
+# ---------------------------------------------------------------------------------------------- Rerun
+def blueprint(episode: int | None):
+    """The default Rerun blueprint: the 3D view of one episode beside its reward terms and stability."""
+    import rerun.blueprint as rrb
+
+    root = episode_path(episode) if episode is not None else "/"
+    series = [rrb.TimeSeriesView(origin=f"{root}/{name}", name=name) for name in (*TERMS, "stability")]
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Spatial3DView(origin=root, name=f"episode {episode}" if episode is not None else "3D"),
+                       rrb.Vertical(*series), column_shares=[3, 2]),
+        rrb.TimePanel(timeline="step"), collapse_panels=True)
+
+
+class RrdWriter:
+    """Writes episodes to one Rerun recording, one entity subtree per episode (``/episodes/0042/...``).
+
+    Bulk data goes through ``send_columns`` on the timelines ``step`` (sequence) and ``time`` (duration, s).
+    """
+
+    def __init__(self, path: Path, world: World, first_episode: int | None = 0, recording_id: str | None = None):
+        import rerun as rr
+
+        self.rr, self.path, self.world = rr, Path(path), world
+        self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+        self.rec.save(str(self.path), default_blueprint=blueprint(first_episode))
+        self.rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    def _index(self, t_first: int, t_last: int) -> list:
+        import pyarrow as pa
+
+        # pa.array(numpy) without an explicit type is ~1000x faster than TimeColumn's own conversion
+        steps = np.arange(t_first, t_last + 1, dtype=np.int64)
+        return [self.rr.TimeColumn("step", sequence=pa.array(steps)),
+                self.rr.TimeColumn("time", duration=(steps * round(self.world.dt * 1e9)).astype("timedelta64[ns]"))]
+
+    def write(self, episodes: list[Episode]) -> None:
+        for ep in episodes:
+            self.write_episode(ep)
+
+    def write_episode(self, ep: Episode) -> None:
+        rr, rec, w = self.rr, self.rec, self.world
+        root, n, s = episode_path(ep.episode), ep.position.shape[1], ep.steps
+        colors = uav_colors(n)
+        h = w.tree_height
+        trees = np.concatenate([ep.trees, np.full((len(ep.trees), 1), h / 2)], axis=1)
+        count = len(trees)
+        rec.log(f"{root}/trees", rr.Cylinders3D(lengths=np.full(count, h), radii=np.full(count, w.tree_radius),
+                                                centers=trees, colors=[115, 77, 38]), static=True)
+        rec.log(f"{root}/targets", rr.Points3D(ep.targets, radii=w.reach_radius, colors=colors), static=True)
+        rec.log(f"{root}/leader_target", rr.Points3D(ep.leader_target[None], radii=0.06, colors=[0, 0, 0]),
+                static=True)
+        keep = np.unique(np.r_[np.arange(0, s + 1, TRAIL_EVERY), s])  # every few steps and the last
+        rec.log(f"{root}/trail", rr.LineStrips3D(ep.position[keep].transpose(1, 0, 2), colors=colors, radii=0.01),
+                static=True)
+        rec.log(f"{root}/uavs", rr.Points3D.from_fields(radii=np.full(n, w.uav_radius), colors=colors), static=True)
+        rec.log(f"{root}/formation/leader", rr.Points3D([[0.0, 0.0, 0.0]], radii=0.05, colors=[0, 0, 0]),
+                static=True)
+        rec.log(f"{root}/formation/slots", rr.Points3D(ep.offsets, radii=0.03, colors=colors), static=True)
+        full = self._index(0, s)
+        sizes = np.full(s + 1, n)
+        rec.send_columns(f"{root}/uavs", indexes=full,
+                         columns=rr.Points3D.columns(positions=ep.position.reshape(-1, 3)).partition(sizes))
+        rec.send_columns(f"{root}/formation", indexes=full, columns=rr.Transform3D.columns(translation=ep.leader))
+        if s == 0:
+            return
+        later = self._index(1, s)
+        sizes = np.full(s, n)
+        # values on a 2^-12 grid: exact in float64 with zero low mantissa bits, which the rrd's LZ4 compresses
+        values = [*(ep.terms[1:, :, j] for j in range(4)), ep.stability[1:]]
+        for name, v in zip((*TERMS, "stability"), values, strict=True):
+            v = np.asarray(v, np.float16).astype(np.float64)
+            rec.send_columns(f"{root}/{name}", indexes=later,
+                             columns=rr.Scalars.columns(scalars=v.reshape(-1)).partition(sizes))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+# ---------------------------------------------------------------------------------------------- both files
+class RolloutWriter:
+    """Both rollout files of one evaluation in ``out_dir``, written as ``*.part`` and renamed by :meth:`close`.
+
+    Args:
+        out_dir: the run dir (``rollouts.mcap`` and ``rollouts.rrd`` go there).
+        world: task constants.
+        metadata: the MCAP ``run`` metadata (see :func:`run_metadata`).
+        mcap, rrd: which files to write.
+        first_episode: episode the .rrd's default blueprint shows.
+    """
+
+    def __init__(self, out_dir: Path, world: World, metadata: dict[str, str] | None = None, mcap: bool = True,
+                 rrd: bool = True, first_episode: int = 0):
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.final = {}
+        self.writers: list = []
+        if mcap:
+            self.final["mcap"] = out_dir / MCAP_NAME
+            self.writers.append(McapWriter(self._part(self.final["mcap"]), world, metadata))
+        if rrd:
+            self.final["rrd"] = out_dir / RRD_NAME
+            self.writers.append(RrdWriter(self._part(self.final["rrd"]), world, first_episode))
+
+    @staticmethod
+    def _part(path: Path) -> Path:
+        path.unlink(missing_ok=True)  # an older complete file of the same name is not this run's
+        return path.with_name(path.name + PART)
+
+    def write(self, episodes: list[Episode]) -> None:
+        for w in self.writers:
+            w.write(episodes)
+
+    def close(self) -> dict[str, Path]:
+        """Finish both files and give them their final names; returns those names."""
+        for w in self.writers:
+            w.close()
+        for path in self.final.values():
+            os.replace(path.with_name(path.name + PART), path)
+        return dict(self.final)
+
+    def abort(self) -> None:
+        """Drop the partial files (an evaluation that raised)."""
+        for w in self.writers:
+            try:
+                w.close()
+            except Exception:  # noqa: BLE001 - best effort on the way out of an error
+                pass
+        for path in self.final.values():
+            path.with_name(path.name + PART).unlink(missing_ok=True)
+
+    def __enter__(self) -> RolloutWriter:
+        return self
+
+    def __exit__(self, kind, value, tb) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.abort()
+
+
+# ---------------------------------------------------------------------------------------------- the hook
+class RolloutRecorder:
+    """An :class:`formation.evaluate.EpisodeHook` that records every episode of an evaluation.
+
+    Per step it keeps references to tensors (positions, velocities, leader, reward terms, causes, the live
+    mask); at the end of a batch it stacks them once, cuts each env's episode out and hands the batch to
+    ``writer`` (anything with ``write(list[Episode])``).
+    """
+
+    def __init__(self, writer, seed: int, split: str):
+        self.writer, self.seed, self.split = writer, seed, split
+
+    def start_batch(self, sim, pilots) -> None:
+        st = sim.state
+        self._start = {"pos": st.pos.clone(), "leader": st.leader.clone(), "episode": st.episode.clone(),
+                       "trees": st.trees[:, : sim.env_cfg.num_trees].clone(), "targets": st.targets.clone(),
+                       "leader_target": st.leader_target.clone()}
+        self._offsets = sim.offsets.detach().cpu().numpy()
+        self._controllers = pilots.names()
+        self._steps: dict[str, list[torch.Tensor]] = {k: [] for k in ("pos", "vel", "leader", "terms", "cause", "live")}
+        self._reached = torch.zeros(sim.num_envs, sim.num_uavs, dtype=torch.bool, device=sim.device)
+
+    def after_step(self, sim, result, live: torch.Tensor) -> None:
+        st, buf = sim.state, self._steps
+        buf["pos"].append(st.pos.clone())
+        buf["vel"].append(st.vel.clone())
+        buf["leader"].append(st.leader.clone())
+        buf["terms"].append(result.terms)
+        buf["cause"].append(result.cause.to(torch.int8))
+        buf["live"].append(live)
+        self._reached = torch.where(result.done.unsqueeze(-1), result.reached, self._reached)
+
+    def end_batch(self, sim, rows: list[dict]) -> None:
+        self.writer.write(self.episodes(rows))
+
+    def episodes(self, rows: list[dict]) -> list[Episode]:
+        """The batch's episodes, in env order, with their rows attached (matched by episode index)."""
+        s0 = {k: v.cpu().numpy() for k, v in self._start.items()}
+        cat = {k: torch.stack(v).cpu().numpy() if v else None for k, v in self._steps.items()}
+        reached = self._reached.cpu().numpy()
+        by_episode = {r["episode"]: r for r in rows}
+        out = []
+        for e, index in enumerate(s0["episode"].tolist()):
+            steps = int(cat["live"][:, e].sum()) if cat["live"] is not None else 0
+            n = s0["pos"].shape[1]
+            terms0 = np.full((1, n, 4), np.nan, np.float32)
+            if steps:
+                terms = np.concatenate([terms0, cat["terms"][:steps, e]])
+                pos = np.concatenate([s0["pos"][e][None], cat["pos"][:steps, e]])
+                vel = np.concatenate([np.zeros((1, n, 3), np.float32), cat["vel"][:steps, e]])
+                leader = np.concatenate([s0["leader"][e][None], cat["leader"][:steps, e]])
+                cause = np.concatenate([np.zeros((1, n), np.int64), cat["cause"][:steps, e].astype(np.int64)])
+            else:
+                terms, pos, vel = terms0, s0["pos"][e][None], np.zeros((1, n, 3), np.float32)
+                leader, cause = s0["leader"][e][None], np.zeros((1, n), np.int64)
+            out.append(Episode(episode=index, seed=self.seed, split=self.split, trees=s0["trees"][e],
+                               targets=s0["targets"][e], offsets=self._offsets, leader_target=s0["leader_target"][e],
+                               controllers=list(self._controllers), position=pos, velocity=vel, leader=leader,
+                               terms=terms, cause=cause, row=by_episode.get(index, {}), reached=reached[e]))
+        return out
+
+
+# ---------------------------------------------------------------------------------------------- reading back
+class RolloutError(Exception):
+    """A rollout file that cannot be read (missing, truncated, not ours)."""
+
+
+def read_mcap(path: Path, episodes: set[int] | None = None) -> tuple[World, list[Episode]]:
+    """Episodes rebuilt from an MCAP file alone (all, or those in ``episodes``), in file order."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    if not path.is_file():
+        raise RolloutError(f"{path}: no such file")
+    starts: dict[int, dict] = {}
+    states: dict[int, list[dict]] = {}
+    ends: dict[int, dict] = {}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for _, channel, message in reader.iter_messages(topics=["/episode/start", "/uav/state",
+                                                                          "/episode/end"]):
+                msg = json.loads(message.data)
+                k = msg["episode"]
+                if episodes is not None and k not in episodes:
+                    continue
+                if channel.topic == "/episode/start":
+                    starts[k] = msg
+                elif channel.topic == "/uav/state":
+                    states.setdefault(k, []).append(msg)
+                else:
+                    ends[k] = msg
+    except (McapError, ValueError, KeyError, EOFError, OSError) as err:
+        raise RolloutError(f"{path}: not a complete rollout MCAP ({type(err).__name__}: {err})") from err
+    if not starts:
+        raise RolloutError(f"{path}: holds no episode" + (f" of {sorted(episodes)}" if episodes else ""))
+    first = next(iter(starts.values()))
+    world = World(dt=first["dt"], uav_radius=first["uav_radius"], tree_radius=first["tree_radius"],
+                  tree_height=first["tree_height"], reach_radius=first["reach_radius"],
+                  leader_speed=first["leader_speed"], max_speed=first["action_limit"][0],
+                  action_limit=first.get("action_limit_kind", "box"))
+    out = []
+    for k, start in starts.items():
+        rows = sorted(states.get(k, []), key=lambda m: m["step"])
+        end = ends.get(k, {})
+
+        def arr(key, rows=rows):
+            return np.array([_none_to_nan(m[key]) for m in rows], np.float32)
+
+        terms = np.array([_none_to_nan(m["terms"]) if m.get("terms") is not None else
+                          np.full((len(start["starts"]), 4), np.nan) for m in rows], np.float32)
+        cause = np.array([[CAUSES.index(c) for c in m["cause"]] for m in rows], np.int64)
+        out.append(Episode(
+            episode=k, seed=start["seed"], split=start.get("split", "eval"), trees=np.array(start["trees"], np.float32),
+            targets=np.array(start["targets"], np.float32), offsets=np.array(start["offsets"], np.float32),
+            leader_target=np.array(start["leader_target"], np.float32), controllers=start["controllers"],
+            position=arr("position"), velocity=arr("velocity"), leader=arr("leader"), terms=terms, cause=cause,
+            row={key: end[key] for key in ("success", "collision", "timeout", "path_cost", "stability", "steps",
+                                           "min_clearance") if key in end},
+            reached=np.array(end["reached"], bool) if "reached" in end else None))
+    return world, out
+
+
+def _none_to_nan(x):
+    if isinstance(x, list):
+        return [_none_to_nan(v) for v in x]
+    return np.nan if x is None else x
+
+
+def rrd_entities(path: Path) -> set[str]:
+    """Entity paths present in an .rrd file (reads every chunk; for tests and checks)."""
+    from rerun.chunk import RrdReader
+
+    return {str(chunk.entity_path) for chunk in RrdReader(str(path)).stream()}

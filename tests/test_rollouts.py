@@ -1,0 +1,274 @@
+"""Rollout logs: the MCAP contract, figures recomputed from the per-step messages, the .rrd's entities,
+no complete-looking file after a killed writer, the replay command's errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from formation.kernels import CAUSES
+from formation.rollouts import (
+    MCAP_NAME,
+    PART,
+    RRD_NAME,
+    TOPICS,
+    _fixed_float,
+    read_mcap,
+    rrd_entities,
+)
+from runners import common
+from runners.evaluate import pilots_for, run_logged
+
+ROOT = Path(__file__).resolve().parent.parent
+EPISODES = 4
+
+
+def tiny_cfg(*extra: str):
+    common.register_configs()
+    return common.check_config(common.compose("evaluate", [
+        f"eval.episodes={EPISODES}", "eval.batch_size=3", "env.max_steps=60", "eval.progress=false",
+        "sim.compile=off", "sim.threads=1", "eval.seed=3", *extra]))
+
+
+@pytest.fixture(scope="module")
+def logged(tmp_path_factory):
+    """Four APF episodes (two batches: 3 + 1) with both logs; returns (dir, rows)."""
+    out = tmp_path_factory.mktemp("rollouts")
+    cfg = tiny_cfg()
+    rows = run_logged(cfg, pilots_for(cfg, "apf"), out, "eval:\n  episodes: 4\n")
+    return out, rows
+
+
+def messages(path: Path) -> dict[str, list[dict]]:
+    with open(path, "rb") as f:
+        out: dict[str, list[dict]] = {t: [] for t in TOPICS}
+        for _, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
+            out[channel.topic].append(json.loads(message.data))
+    return out
+
+
+def test_both_files_and_no_part_left(logged):
+    out, _ = logged
+    assert (out / MCAP_NAME).stat().st_size > 0 and (out / RRD_NAME).stat().st_size > 0
+    assert not list(out.glob(f"*{PART}"))
+
+
+def test_message_counts_equal_the_statistics(logged):
+    out, rows = logged
+    with open(out / MCAP_NAME, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        stats, channels = summary.statistics, summary.channels
+        counted: dict[int, int] = {}
+        for _, channel, _ in reader.iter_messages():
+            counted[channel.id] = counted.get(channel.id, 0) + 1
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert counted == dict(stats.channel_message_counts)
+    assert sum(counted.values()) == stats.message_count
+    by_topic = {channels[c].topic: n for c, n in counted.items()}
+    assert by_topic["/episode/start"] == by_topic["/episode/end"] == EPISODES
+    assert by_topic["/uav/state"] == sum(r["steps"] + 1 for r in rows)
+    assert by_topic["/scene"] == by_topic["/uav/state"] + 0  # one per step, the first also draws the forest
+    assert {s.name for s in summary.schemas.values()} >= {"foxglove.SceneUpdate"}
+    assert set(meta["run"]) >= {"config", "git_commit", "packages", "command"}
+    assert "episodes: 4" in meta["run"]["config"]
+
+
+def _is_vec3_list(x, n):
+    return len(x) == n and all(len(v) == 3 and all(isinstance(c, float | int) for c in v) for v in x)
+
+
+def test_every_field_present_and_typed(logged):
+    out, _ = logged
+    msgs = messages(out / MCAP_NAME)
+    n = 9
+    for s in msgs["/episode/start"]:
+        for key in ("seed", "num_trees", "episode"):
+            assert isinstance(s[key], int)
+        for key in ("dt", "uav_radius", "tree_radius", "reach_radius", "tree_height", "leader_speed"):
+            assert isinstance(s[key], float)
+        assert len(s["trees"]) == s["num_trees"] and all(len(t) == 2 for t in s["trees"])
+        for key in ("starts", "targets", "offsets"):
+            assert _is_vec3_list(s[key], n)
+        assert len(s["leader_start"]) == len(s["leader_target"]) == len(s["action_limit"]) == 3
+        assert s["controllers"] == ["apf"] * n
+    assert len({s["episode"] for s in msgs["/episode/start"]}) == EPISODES
+    for m in msgs["/uav/state"]:
+        assert isinstance(m["episode"], int) and isinstance(m["step"], int) and isinstance(m["time"], float)
+        for key in ("position", "velocity", "desired"):
+            assert _is_vec3_list(m[key], n)
+        assert len(m["collided"]) == n and all(isinstance(c, bool) for c in m["collided"])
+        assert all(c in CAUSES for c in m["cause"])
+        if m["step"] == 0:
+            assert m["reward"] is None and m["velocity"] == [[0.0] * 3] * n
+        else:
+            assert len(m["reward"]) == n and all(isinstance(r, float) for r in m["reward"])
+            assert abs(m["time"] - m["step"] * 0.1) < 1e-9
+    for e in msgs["/episode/end"]:
+        assert isinstance(e["steps"], int) and isinstance(e["success"], bool)
+        assert e["collision"] in CAUSES and len(e["reached"]) == n
+        assert isinstance(e["path_cost"], float) and isinstance(e["stability"], float)
+    scene = msgs["/scene"]
+    assert {ent["id"] for ent in scene[0]["entities"]} == {"trees", "targets", "uavs"}
+    assert len(scene[1]["entities"][0]["spheres"]) == n
+
+
+def test_figures_recomputed_from_states_equal_episode_end_and_jsonl(logged):
+    out, rows = logged
+    msgs = messages(out / MCAP_NAME)
+    starts = {s["episode"]: s for s in msgs["/episode/start"]}
+    ends = {e["episode"]: e for e in msgs["/episode/end"]}
+    for row in rows:
+        k, end = row["episode"], ends[row["episode"]]
+        for key in ("steps", "success", "collision", "path_cost", "stability", "min_clearance", "timeout"):
+            assert end[key] == row[key], key  # exactly metrics.json's figures
+        assert sum(end["reached"]) == row["reached"]
+        states = sorted((m for m in msgs["/uav/state"] if m["episode"] == k), key=lambda m: m["step"])
+        assert [m["step"] for m in states] == list(range(end["steps"] + 1))
+        vel = np.array([m["velocity"] for m in states[1:]])
+        path = float(np.linalg.norm(vel, axis=-1).sum() * starts[k]["dt"])
+        assert path == pytest.approx(end["path_cost"], rel=2e-3, abs=2e-3)
+        pos, des = np.array([m["position"] for m in states[1:]]), np.array([m["desired"] for m in states[1:]])
+        stability = float((1.0 / (1.0 + np.linalg.norm(pos - des, axis=-1))).mean())
+        assert stability == pytest.approx(end["stability"], abs=2e-3)
+        last = np.array(states[-1]["position"])
+        within = np.linalg.norm(last - np.array(starts[k]["targets"]), axis=-1) < starts[k]["reach_radius"]
+        collided = any(any(m["collided"]) for m in states)
+        assert (bool(within.all()) and not collided) == end["success"]
+        assert np.array_equal(np.array(states[0]["position"]), np.array(starts[k]["starts"]))
+
+
+def test_rrd_holds_every_episode(logged):
+    out, rows = logged
+    found = rrd_entities(out / RRD_NAME)
+    for row in rows:
+        root = f"/episodes/{row['episode']:04d}"
+        for leaf in ("uavs", "trees", "targets", "trail", "formation", "formation/slots", "R_obs", "stability"):
+            assert f"{root}/{leaf}" in found, f"{root}/{leaf}"
+
+
+def test_read_mcap_rebuilds_the_episodes(logged):
+    out, rows = logged
+    world, episodes = read_mcap(out / MCAP_NAME)
+    assert world.dt == pytest.approx(0.1) and [e.episode for e in episodes] == [r["episode"] for r in rows]
+    for ep, row in zip(episodes, rows, strict=True):
+        assert ep.steps == row["steps"] and ep.position.shape == (row["steps"] + 1, 9, 3)
+        assert ep.row["path_cost"] == row["path_cost"]
+
+
+def test_fixed_width_numbers_read_back_as_rounded_values():
+    rng = np.random.default_rng(0)
+    values = np.concatenate([rng.normal(0, 30, (50, 7)), [[-0.00049, -0.0005, 0.0, -0.0, 999.9994, -999.9994, 5]]])
+    text, bad = _fixed_float(values, 3)
+    assert not bad.any()
+    width = 8
+    for row, raw in zip(values, text.reshape(len(values), -1, width), strict=True):
+        for v, chars in zip(row, raw, strict=True):
+            assert json.loads(chars.tobytes().decode()) == pytest.approx(float(v), abs=0.0005 + 1e-9)  # to 1e-3
+    _, bad = _fixed_float(np.array([[1.0, np.nan], [1.0, 2.0], [1000.0, 0.0], [np.inf, 0.0]]), 3)
+    assert bad.tolist() == [True, False, True, True]
+
+
+KILLED = textwrap.dedent("""
+    import os, signal, sys
+    sys.path.insert(0, {root!r})
+    from pathlib import Path
+    from formation.evaluate import run_episodes
+    from formation.rollouts import RolloutRecorder, RolloutWriter, World
+    from runners.evaluate import pilots_for
+    from tests.test_rollouts import tiny_cfg
+
+    cfg = tiny_cfg()
+    class Killer(RolloutRecorder):
+        def end_batch(self, sim, rows):
+            super().end_batch(sim, rows)
+            os.kill(os.getpid(), signal.SIGKILL)  # mid-run: after the first batch was written
+    writer = RolloutWriter(Path({out!r}), World.from_env(cfg.env), {{"config": ""}})
+    run_episodes(cfg, pilots_for(cfg, "apf"), Killer(writer, 0, "eval"))
+""")
+
+
+def test_killed_writer_leaves_no_complete_looking_file(tmp_path):
+    code = KILLED.format(root=str(ROOT), out=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    assert not (tmp_path / MCAP_NAME).exists() and not (tmp_path / RRD_NAME).exists()
+    part = tmp_path / (MCAP_NAME + PART)
+    assert part.exists()
+    with open(part, "rb") as f, pytest.raises(Exception):  # noqa: B017 - any read error: not a complete MCAP
+        make_reader(f).get_summary().statistics.message_count  # noqa: B018
+    replay = subprocess.run([sys.executable, "runners/replay.py", str(tmp_path)], cwd=ROOT, capture_output=True,
+                            text=True, timeout=60)
+    assert replay.returncode == 2 and len(replay.stderr.strip().splitlines()) == 1
+    assert "never finished" in replay.stderr
+
+
+def test_replay_rejects_a_truncated_rrd_and_mcap(logged, tmp_path):
+    out, _ = logged
+    for name in (RRD_NAME, MCAP_NAME):
+        data = (out / name).read_bytes()
+        (tmp_path / name).write_bytes(data[: len(data) // 2])
+    for extra in ([], ["--from-mcap"]):
+        proc = subprocess.run([sys.executable, "runners/replay.py", str(tmp_path), *extra], cwd=ROOT,
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert proc.stderr.startswith("error: ")
+
+
+def test_replay_from_mcap_rebuilds_an_rrd(logged, tmp_path):
+    out, rows = logged
+    rebuilt = tmp_path / "re.rrd"
+    proc = subprocess.run([sys.executable, "runners/replay.py", str(out / MCAP_NAME), "--from-mcap", "--out",
+                           str(rebuilt), "--episode", str(rows[1]["episode"]), "--screenshot", str(tmp_path / "x.png")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert rebuilt.exists(), proc.stderr
+    assert f"/episodes/{rows[1]['episode']:04d}/uavs" in rrd_entities(rebuilt)
+    if proc.returncode == 0:
+        assert (tmp_path / "x.png").stat().st_size > 10_000
+    else:  # no Vulkan driver here: one line naming what to install
+        assert proc.returncode == 2 and "mesa-vulkan-drivers" in proc.stderr
+
+
+class _NaNAfter:
+    """Hovers, then asks UAV 2 for a NaN velocity at step 3 (an invalid action ends the episode)."""
+
+    name = "nan_test"
+
+    def __init__(self):
+        self.calls = 0
+
+    def act(self, sim):
+        import torch
+
+        self.calls += 1
+        out = torch.zeros(sim.num_envs, sim.num_uavs, 3)
+        if self.calls == 3:
+            out[:, 2] = float("nan")
+        return out
+
+    def reset(self, env_ids):
+        pass
+
+
+def test_invalid_action_is_logged_as_null_and_invalid_action(tmp_path):
+    from formation.controllers import Pilots
+    from formation.evaluate import run_episodes
+    from formation.rollouts import RolloutRecorder, RolloutWriter, World
+
+    cfg = tiny_cfg("eval.episodes=1", "eval.batch_size=1")
+    with RolloutWriter(tmp_path, World.from_env(cfg.env), mcap=True, rrd=False) as writer:
+        rows = run_episodes(cfg, lambda sim: Pilots(sim.num_uavs, _NaNAfter()),
+                            RolloutRecorder(writer, cfg.eval.seed, cfg.eval.split))
+    msgs = messages(tmp_path / MCAP_NAME)
+    end = msgs["/episode/end"][0]
+    assert end["collision"] == rows[0]["collision"] == "invalid_action" and not end["success"]
+    last = msgs["/uav/state"][-1]
+    assert last["step"] == end["steps"] and last["cause"][2] == "invalid_action" and last["collided"][2]
+    assert msgs["/episode/start"][0]["controllers"] == ["nan_test"] * 9
