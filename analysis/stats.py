@@ -1,0 +1,228 @@
+"""Intervals across episodes and across seeds, per group, and differences between groups (scipy).
+
+Across episodes: the episodes of a group's evaluations pooled (Wilson for the success rate, Student t for
+the means over successful episodes): with one evaluation this is exactly the job's ``metrics.json``.
+Across seeds: one value per evaluation (a training seed, or an evaluation seed), then a Student t interval
+over those values; it needs two seeds at least.
+
+Differences against a reference group: success rates with Newcombe's interval, the paired version (his
+method 10, Wilson scores with the phi correlation of the pairs) when both groups flew the same episodes
+(same split, evaluation seed and episode index, and the same training seeds where both have several), else
+the independent version; means over successful episodes with a Welch t interval; per-seed values with a
+Welch t interval (a one-sample t interval where one side has a single seed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from formation.kernels import CAUSES
+from formation.metrics import mean_ci, wilson
+
+from .load import Study
+
+HEADLINE = ("success", "path_cost", "stability", "steps")
+"""The Table 2 metrics: success rate (fraction), path cost (m, all UAVs), stability score (0..1), steps."""
+MEANS = ("path_cost", "stability", "steps")
+"""Means over the successful episodes (a failed episode is cut short: SPEC 10)."""
+PAIR_KEY = ["split", "eval_seed", "episode"]
+
+
+def t_interval(values, confidence: float = 0.95) -> tuple[float, float, float]:
+    """Mean and Student t interval of per-seed values; nan bounds below two values (width 0 when all equal)."""
+    x = np.asarray([v for v in values if v == v], dtype=float)
+    if len(x) == 0:
+        return math.nan, math.nan, math.nan
+    mean, (lo, hi) = mean_ci(x, confidence)
+    return mean, lo, hi
+
+
+def group_summary(study: Study, confidence: float = 0.95) -> pd.DataFrame:
+    """One row per group: seeds (evaluations), episodes, and for each headline metric its value with the
+    interval across episodes (``x``, ``x_lo``, ``x_hi``) and the mean over seeds with its t interval
+    (``x_seeds``, ``x_seeds_lo``, ``x_seeds_hi``). Success is a fraction; collision and time-out rates too."""
+    evals, episodes = study.evaluations(), study.unique_episodes()
+    rows = []
+    for group in study.groups:
+        ev, ep = evals[evals["group"] == group], episodes[episodes["group"] == group]
+        ok = ep[ep["success"].astype(bool)]
+        row = {"group": group, "controller": ev["controller"].iloc[0], "arm": ev["arm"].iloc[0],
+               "seeds": len(ev), "episodes": len(ep), "successes": len(ok)}
+        row["success"] = len(ok) / len(ep) if len(ep) else math.nan
+        row["success_lo"], row["success_hi"] = wilson(len(ok), len(ep), confidence)
+        for key in MEANS:
+            row[key], (row[f"{key}_lo"], row[f"{key}_hi"]) = mean_ci(ok[key].to_numpy(float), confidence)
+        for key, column in (("success", "success_rate"), *((k, f"{k}_mean") for k in MEANS)):
+            row[f"{key}_seeds"], row[f"{key}_seeds_lo"], row[f"{key}_seeds_hi"] = t_interval(ev[column], confidence)
+        for cause in CAUSES[1:]:
+            row[f"collision_{cause}"] = float((ep["collision"] == cause).mean()) if len(ep) else math.nan
+        row["timeout"] = float(ep["timeout"].astype(bool).mean())
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def newcombe_paired(both: int, only_a: int, only_b: int, neither: int,
+                    confidence: float = 0.95) -> tuple[float, float, float]:
+    """Difference p_a - p_b of two success rates measured on the same episodes, with Newcombe's (1998)
+    method-10 interval. Counts: episodes both succeed, only A, only B, neither. Returns (diff, lo, hi)."""
+    n = both + only_a + only_b + neither
+    if n == 0:
+        return math.nan, math.nan, math.nan
+    p_a, p_b = (both + only_a) / n, (both + only_b) / n
+    l_a, u_a = wilson(both + only_a, n, confidence)
+    l_b, u_b = wilson(both + only_b, n, confidence)
+    denom = (both + only_a) * (only_b + neither) * (both + only_b) * (only_a + neither)
+    phi = (both * neither - only_a * only_b) / math.sqrt(denom) if denom > 0 else 0.0
+    diff = p_a - p_b
+    dl = (p_a - l_a) ** 2 - 2 * phi * (p_a - l_a) * (u_b - p_b) + (u_b - p_b) ** 2
+    du = (u_a - p_a) ** 2 - 2 * phi * (u_a - p_a) * (p_b - l_b) + (p_b - l_b) ** 2
+    return diff, max(-1.0, diff - math.sqrt(max(dl, 0.0))), min(1.0, diff + math.sqrt(max(du, 0.0)))
+
+
+def newcombe_independent(wins_a: int, n_a: int, wins_b: int, n_b: int,
+                         confidence: float = 0.95) -> tuple[float, float, float]:
+    """Difference p_a - p_b of two independent success rates with Newcombe's hybrid Wilson score interval."""
+    if n_a == 0 or n_b == 0:
+        return math.nan, math.nan, math.nan
+    p_a, p_b = wins_a / n_a, wins_b / n_b
+    (l_a, u_a), (l_b, u_b) = wilson(wins_a, n_a, confidence), wilson(wins_b, n_b, confidence)
+    diff = p_a - p_b
+    return diff, diff - math.hypot(p_a - l_a, u_b - p_b), diff + math.hypot(u_a - p_a, p_b - l_b)
+
+
+def welch(a, b, confidence: float = 0.95) -> tuple[float, float, float]:
+    """Difference of means mean(a) - mean(b) with a Welch t interval; a one-sample t interval of a - b[0]
+    (or a[0] - b) where one side has a single value; nan where neither side has two."""
+    a = np.asarray([v for v in a if v == v], dtype=float)
+    b = np.asarray([v for v in b if v == v], dtype=float)
+    if len(a) == 0 or len(b) == 0:
+        return math.nan, math.nan, math.nan
+    diff = float(a.mean() - b.mean())
+    if len(a) < 2 and len(b) < 2:
+        return diff, math.nan, math.nan
+    if len(b) == 1 or len(a) == 1:
+        _, lo, hi = t_interval(a - b[0] if len(b) == 1 else a[0] - b, confidence)
+        return diff, lo, hi
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    se = math.sqrt(va + vb)
+    if se == 0:
+        return diff, diff, diff
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    half = float(stats.t.ppf(0.5 + confidence / 2, dof)) * se
+    return diff, diff - half, diff + half
+
+
+def pair_episodes(a: pd.DataFrame, b: pd.DataFrame) -> pd.DataFrame | None:
+    """The episodes of two groups matched one to one (same split, evaluation seed, episode; and training seed
+    where both groups have several evaluations), or None when they did not fly the same episodes."""
+    for key in (PAIR_KEY, ["seed", *PAIR_KEY]):
+        if a.duplicated(subset=key).any() or b.duplicated(subset=key).any():
+            continue
+        merged = a[[*key, "success"]].merge(b[[*key, "success"]], on=key, suffixes=("_a", "_b"))
+        if len(merged) == len(a) == len(b):
+            return merged
+    return None
+
+
+BOOTSTRAP = 2000
+"""Resamples of the paired bootstrap."""
+
+
+def _same_keys(a: pd.DataFrame, b: pd.DataFrame) -> bool:
+    keys_a, keys_b = set(map(tuple, a[PAIR_KEY].to_numpy())), set(map(tuple, b[PAIR_KEY].to_numpy()))
+    return bool(keys_a) and keys_a == keys_b
+
+
+def paired_bootstrap(a: pd.DataFrame, b: pd.DataFrame, confidence: float = 0.95,
+                     resamples: int = BOOTSTRAP, seed: int = 0) -> tuple[float, float, float]:
+    """Difference of success rates of two groups that flew the same episodes, possibly several times (one per
+    training seed): per episode key the success averaged over the group's seeds, then a bootstrap over episode
+    keys (percentile interval). Returns (diff, lo, hi)."""
+    rate_a = a.groupby(PAIR_KEY)["success"].mean()
+    rate_b = b.groupby(PAIR_KEY)["success"].mean().reindex(rate_a.index)
+    d = (rate_a - rate_b).to_numpy(float)
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, len(d), size=(resamples, len(d)))].mean(axis=1)
+    lo, hi = np.quantile(means, [0.5 - confidence / 2, 0.5 + confidence / 2])
+    return float(d.mean()), float(lo), float(hi)
+
+
+def compare(study: Study, reference: str, confidence: float = 0.95) -> pd.DataFrame:
+    """Each group against ``reference``: one row per (group, metric) with the group's value, the reference's,
+    the difference (group - reference) and its interval across episodes (``lo``, ``hi``, ``method``), and the
+    difference of the per-seed means with its interval (``seeds_diff``, ``seeds_lo``, ``seeds_hi``)."""
+    episodes, evals = study.unique_episodes(), study.evaluations()
+    ref_ep, ref_ev = episodes[episodes["group"] == reference], evals[evals["group"] == reference]
+    rows = []
+    for group in study.groups:
+        if group == reference:
+            continue
+        ep, ev = episodes[episodes["group"] == group], evals[evals["group"] == group]
+        pairs = pair_episodes(ep, ref_ep)
+        if pairs is not None:
+            a, b = pairs["success_a"].astype(bool), pairs["success_b"].astype(bool)
+            diff, lo, hi = newcombe_paired(int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()),
+                                           int((~a & ~b).sum()), confidence)
+            method = f"Newcombe paired (method 10), {len(pairs)} paired episodes"
+        elif _same_keys(ep, ref_ep):
+            diff, lo, hi = paired_bootstrap(ep, ref_ep, confidence)
+            method = (f"paired bootstrap over {len(ep[PAIR_KEY].drop_duplicates())} episodes ({BOOTSTRAP} "
+                      "resamples, percentile; seeds averaged within an episode)")
+        else:
+            diff, lo, hi = newcombe_independent(int(ep["success"].sum()), len(ep), int(ref_ep["success"].sum()),
+                                                len(ref_ep), confidence)
+            method = "Newcombe independent (hybrid Wilson score): episodes not paired"
+        row = {"group": group, "reference": reference, "metric": "success", "value": ep["success"].mean(),
+               "reference_value": ref_ep["success"].mean(), "diff": diff, "lo": lo, "hi": hi, "method": method}
+        rows.append(row | _seed_diff(ev["success_rate"], ref_ev["success_rate"], confidence))
+        for key in MEANS:
+            x = ep.loc[ep["success"].astype(bool), key]
+            y = ref_ep.loc[ref_ep["success"].astype(bool), key]
+            d, lo, hi = welch(x, y, confidence)
+            rows.append({"group": group, "reference": reference, "metric": key,
+                         "value": x.mean() if len(x) else math.nan, "reference_value": y.mean() if len(y) else math.nan,
+                         "diff": d, "lo": lo, "hi": hi, "method": "Welch t over successful episodes"}
+                        | _seed_diff(ev[f"{key}_mean"], ref_ev[f"{key}_mean"], confidence))
+    return pd.DataFrame(rows)
+
+
+def _seed_diff(a: pd.Series, b: pd.Series, confidence: float) -> dict:
+    d, lo, hi = welch(a, b, confidence) if len(a) > 1 or len(b) > 1 else (math.nan, math.nan, math.nan)
+    return {"seeds_diff": d, "seeds_lo": lo, "seeds_hi": hi, "seeds": f"{len(a)} vs {len(b)}"}
+
+
+# ---------------------------------------------------------------------------------------------- rollouts
+
+
+def stability_over_time(steps: pd.DataFrame) -> pd.DataFrame:
+    """Mean formation stability per (group, UAV, step) over episodes. Input: :meth:`Study.rollouts`."""
+    return steps.groupby(["group", "uav", "step"], as_index=False)["stability"].mean()
+
+
+def stability_by_trees(steps: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """Per-UAV-step stability against the number of trees within the sensing radius: per (group, trees_near)
+    the mean, a t interval across episodes (one mean per episode and tree count) and the number of UAV-steps."""
+    per_episode = steps.groupby(["group", "job", "episode", "trees_near"], as_index=False)["stability"].mean()
+    rows = []
+    for (group, near), frame in per_episode.groupby(["group", "trees_near"]):
+        mean, lo, hi = t_interval(frame["stability"], confidence)
+        n = int(((steps["group"] == group) & (steps["trees_near"] == near)).sum())
+        rows.append({"group": group, "trees_near": int(near), "stability": mean, "lo": lo, "hi": hi,
+                     "episodes": len(frame), "uav_steps": n})
+    return pd.DataFrame(rows)
+
+
+def first_to_lose_formation(steps: pd.DataFrame, threshold: float = 0.5) -> pd.DataFrame:
+    """Which UAV slot loses formation first: per episode, the UAV whose error |p - p_des| first exceeds
+    ``threshold`` (m); ties at the same step go to the larger error. One row per (group, job, episode) with
+    ``uav`` and ``step`` (episodes in which no UAV exceeds the threshold are left out)."""
+    over = steps[steps["error"] > threshold]
+    if over.empty:
+        return pd.DataFrame(columns=["group", "job", "episode", "uav", "step", "error"])
+    over = over.sort_values(["group", "job", "episode", "step", "error"], ascending=[True, True, True, True, False])
+    return over.groupby(["group", "job", "episode"], as_index=False).first()[
+        ["group", "job", "episode", "uav", "step", "error"]]

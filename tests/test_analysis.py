@@ -1,0 +1,272 @@
+"""analysis/: loaders, intervals, the report and the notebooks, on a tiny multirun made here (2 arms x 2 seeds)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis import report, stats
+from analysis.load import LoadError, load, load_rollouts
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ["env.num_uavs=3", "chain.order=[1,0]", "chain.rounds=0", "chain.steps_per_stage=384", "ppo.num_envs=16",
+        "ppo.num_steps_per_env=8", "chain.stage_eval_episodes=2", "eval.episodes=8", "eval.batch_size=8",
+        "env.max_steps=300", "eval.progress=false", "sim.compile=off", "sim.threads=1"]
+"""A chain of 2 stages x 3 PPO iterations on 3 UAVs, 8 evaluation episodes: the APF succeeds in most, in 300
+steps; a job takes about 10 s on one core."""
+
+
+# ---------------------------------------------------------------------------------------------- fixtures
+
+
+def write_mcap(path: Path, episodes: list[dict], num_uavs: int, seed: int = 0) -> None:
+    """A rollouts.mcap after the contract (/episode/start, /uav/state each step from 0, /episode/end), with
+    made-up straight flights plus noise: enough to exercise the loaders where runners do not record yet."""
+    from mcap.well_known import MessageEncoding, SchemaEncoding
+    from mcap.writer import Writer
+
+    rng = np.random.default_rng(seed)
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start()
+        schema = writer.register_schema("json", SchemaEncoding.JSONSchema, b"{}")
+        channels = {t: writer.register_channel(t, MessageEncoding.JSON, schema)
+                    for t in ("/episode/start", "/uav/state", "/episode/end")}
+        t_ns = 0
+
+        def put(topic: str, data: dict) -> None:
+            nonlocal t_ns
+            t_ns += 1_000_000
+            writer.add_message(channels[topic], log_time=t_ns, publish_time=t_ns, data=json.dumps(data).encode())
+
+        for e in episodes:
+            starts = np.stack([np.zeros(num_uavs), np.arange(num_uavs) - 1.0, np.full(num_uavs, 1.5)], -1)
+            targets = starts + [5.5, 0.0, 0.0]
+            trees = rng.uniform([0.5, -2], [5, 2], size=(40, 2))
+            put("/episode/start", {"episode": e["episode"], "seed": e["seed"], "dt": 0.1, "trees": trees.tolist(),
+                                   "starts": starts.tolist(), "targets": targets.tolist(),
+                                   "offsets": (starts - starts.mean(0)).tolist(),
+                                   "leader_start": starts.mean(0).tolist(), "leader_target": targets.mean(0).tolist()})
+            steps = int(e["steps"])
+            for k in range(steps + 1):
+                desired = starts + (targets - starts) * k / steps
+                position = desired + rng.normal(0, 0.05 + 0.3 * k / steps, desired.shape)
+                put("/uav/state", {"episode": e["episode"], "step": k, "time": 0.1 * k, "position": position.tolist(),
+                                   "velocity": np.zeros_like(position).tolist(), "desired": desired.tolist(),
+                                   "reward": None if k == 0 else rng.normal(size=num_uavs).tolist(),
+                                   "collided": [False] * num_uavs})
+            put("/episode/end", {k: e[k] for k in ("episode", "steps", "success", "collision", "path_cost",
+                                                   "stability", "reached")})
+        writer.finish()
+
+
+def run_sweep(out: Path, *args: str, timeout: float = 400) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, str(ROOT / "runners" / "run.py"), "-m", *args, f"hydra.sweep.dir={out}"],
+                          cwd=out.parent, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="session")
+def sweep(tmp_path_factory) -> Path:
+    """``runners/run.py -m experiment=paper,no_heuristic seed=0,1`` at tiny sizes (basic launcher), with a
+    rollouts.mcap in every evaluation dir (ours where the runners write none)."""
+    out = tmp_path_factory.mktemp("analysis") / "sweep"
+    run_sweep(out, "experiment=paper,no_heuristic", "seed=0,1", *TINY)
+    for metrics in sorted(out.glob("*/eval/*/metrics.json")):
+        if not (metrics.parent / "rollouts.mcap").exists():
+            rows = [json.loads(line) for line in (metrics.parent / "episodes.jsonl").read_text().splitlines()]
+            write_mcap(metrics.parent / "rollouts.mcap", rows[:4], num_uavs=3)
+    return out
+
+
+@pytest.fixture(scope="session")
+def sweep_report(sweep, tmp_path_factory) -> Path:
+    """``python -m analysis.report SWEEP --out OUT`` run as a user would."""
+    out = tmp_path_factory.mktemp("report")
+    proc = subprocess.run([sys.executable, "-m", "analysis.report", str(sweep), "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+def job_metrics(sweep: Path) -> dict[tuple[str, str], dict]:
+    return {(p.parent.parent.parent.name, p.parent.name): json.loads(p.read_text())
+            for p in sweep.glob("*/eval/*/metrics.json")}
+
+
+def same(a, b) -> bool:
+    if a is None or b is None or (isinstance(a, float) and math.isnan(a)):
+        return (a is None or math.isnan(a)) and (b is None or (isinstance(b, float) and math.isnan(b)))
+    return math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------- the sweep
+
+
+def test_every_job_of_the_sweep_describes_itself(sweep):
+    jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert len(jobs) == 4
+    for job in jobs:
+        meta = json.loads((job / "run.json").read_text())
+        overrides = (job / ".hydra" / "overrides.yaml").read_text()
+        assert meta["git_commit"] and f"seed={meta['seed']}" in overrides and "experiment=" in overrides
+        assert (job / "config.yaml").exists()
+
+
+def test_loader_finds_arms_seeds_groups_and_the_keys_that_differ(sweep):
+    study = load(sweep)
+    assert study.arms == ["experiment=paper", "experiment=no_heuristic"]
+    assert study.groups == ["PPO experiment=paper", "PPO experiment=no_heuristic", "APF"]
+    assert sorted(study.job_table["seed"]) == [0, 0, 1, 1]
+    assert study.differing["heuristic.schedule"] == {"experiment=paper": "constant", "experiment=no_heuristic": "off"}
+    assert "seed" not in study.differing
+    # the APF flies the same 8 episodes in every job: one evaluation, counted once
+    assert study.evaluations()["group"].value_counts()["APF"] == 1
+    assert len(study.episodes) == 8 * 8 and len(study.unique_episodes()) == 8 * 5
+    assert set(study.train["stage"]) == {0, 1} and {"R_obs", "R_pc", "R_fc", "R_vs"} <= set(study.train.columns)
+
+
+def test_report_numbers_equal_the_jobs_metrics_json(sweep, sweep_report):
+    data = json.loads((sweep_report / "report.json").read_text())
+    expected = job_metrics(sweep)
+    assert len(data["jobs"]) == len(expected) == 8
+    for row in data["jobs"]:
+        m = expected[(row["job"], row["controller"])]
+        for key in ("success_rate", "path_cost_mean", "stability_mean", "steps_mean", "timeout_rate"):
+            assert same(row[key], m[key]), key
+        assert same(row["success_lo"], m["success_ci95"][0]) and same(row["success_hi"], m["success_ci95"][1])
+    md = (sweep_report / "report.md").read_text()
+    for m in expected.values():
+        lo, hi = m["success_ci95"]
+        assert f"{100 * m['success_rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]" in md
+    summary = {r["group"]: r for r in data["summary"]}
+    apf = expected[("0", "apf")]  # one evaluation: the group's figures are that job's
+    for key in ("path_cost", "stability", "steps"):
+        assert same(summary["APF"][key], apf[f"{key}_mean"])
+        assert same(summary["APF"][f"{key}_lo"], apf[f"{key}_ci95"][0])
+    assert same(summary["APF"]["success"], apf["success_rate"])
+    for arm, jobs in (("experiment=paper", ("0", "1")), ("experiment=no_heuristic", ("2", "3"))):
+        rates = [expected[(j, "ppo")]["success_rate"] for j in jobs]
+        assert same(summary[f"PPO {arm}"]["success_seeds"], float(np.mean(rates)))
+        assert summary[f"PPO {arm}"]["seeds"] == 2 and summary[f"PPO {arm}"]["episodes"] == 16
+    assert data["reference"] == "PPO experiment=paper"
+    for text in ("Table 2 layout", "96%", "86%", "88%", "52.25", "0.89", "heuristic.schedule", "Newcombe",
+                 "Ablation", "collision"):
+        assert text in md
+    html = (sweep_report / "report.html").read_text()
+    assert "data:image/png;base64," in html and "src='figures/" not in html
+    for name in ("training_0.png", "reward_terms_1.png", "collision_causes.png", "stability_trees.png",
+                 "first_to_lose.png", "stability_time.png"):
+        assert (sweep_report / "figures" / name).stat().st_size > 1000
+
+
+def test_report_on_a_single_run_and_another_reference(sweep, tmp_path):
+    assert report.main([str(sweep / "2"), "--out", str(tmp_path), "--reference", "apf", "--no-stills"]) == 0
+    data = json.loads((tmp_path / "report.json").read_text())
+    assert data["groups"] == ["PPO", "APF"] and data["reference"] == "APF"
+    m = json.loads((sweep / "2" / "eval" / "ppo" / "metrics.json").read_text())
+    ppo = next(r for r in data["summary"] if r["group"] == "PPO")
+    assert same(ppo["success"], m["success_rate"]) and same(ppo["success_hi"], m["success_ci95"][1])
+    success = next(r for r in data["comparison"] if r["metric"] == "success")
+    assert success["method"].startswith("Newcombe paired")
+
+
+def test_report_on_an_evaluation_run_with_its_recording(tmp_path):
+    run_dir = tmp_path / "apf"
+    proc = subprocess.run([sys.executable, str(ROOT / "runners" / "evaluate.py"), "controller=apf", "eval.episodes=4",
+                           "eval.batch_size=4", "env.num_uavs=3", "env.max_steps=300", "eval.progress=false",
+                           f"hydra.run.dir={run_dir}"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    if not (run_dir / "rollouts.mcap").exists():
+        rows = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
+        write_mcap(run_dir / "rollouts.mcap", rows, num_uavs=3)
+    assert report.main([str(run_dir), "--out", str(tmp_path / "report"), "--no-stills"]) == 0
+    data = json.loads((tmp_path / "report" / "report.json").read_text())
+    m = json.loads((run_dir / "metrics.json").read_text())
+    assert data["groups"] == ["APF"] and same(data["summary"][0]["stability"], m["stability_mean"])
+    steps = load(run_dir).rollouts()
+    assert steps["episode"].nunique() == 4 and set(steps["uav"]) == {0, 1, 2}
+    assert (tmp_path / "report" / "figures" / "stability_trees.png").exists()
+
+
+@pytest.mark.parametrize("name", ["stability", "training"])
+def test_notebooks_execute_on_the_sweep(sweep, name, tmp_path):
+    from analysis.notebooks import execute
+
+    notebook = execute(name, sweep, tmp_path / f"{name}.ipynb", timeout=240)
+    outputs = [o for c in notebook.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o.get("output_type") == "error"]
+    assert sum("image/png" in o.get("data", {}) for o in outputs) >= 3
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+
+
+def test_no_runs_or_a_truncated_file_is_one_line_and_exit_2(sweep, tmp_path, capsys):
+    assert report.main([str(tmp_path)]) == 2
+    assert "holds no runs" in capsys.readouterr().err
+    cut = tmp_path / "cut"
+    subprocess.run(["cp", "-r", str(sweep / "0"), str(cut)], check=True)
+    text = (cut / "eval" / "ppo" / "metrics.json").read_text()
+    (cut / "eval" / "ppo" / "metrics.json").write_text(text[: len(text) // 2])
+    assert report.main([str(cut)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "metrics.json: truncated" in err
+    (cut / "eval" / "ppo" / "metrics.json").write_text(text)
+    rows = (cut / "eval" / "apf" / "episodes.jsonl").read_text()
+    (cut / "eval" / "apf" / "episodes.jsonl").write_text(rows[:-40])
+    assert report.main([str(cut)]) == 2
+    assert "episodes.jsonl: line 8 is truncated" in capsys.readouterr().err
+    with pytest.raises(LoadError, match="truncated or unreadable MCAP"):
+        (tmp_path / "bad.mcap").write_bytes((cut / "eval" / "apf" / "rollouts.mcap").read_bytes()[:500])
+        load_rollouts(tmp_path / "bad.mcap")
+
+
+# ---------------------------------------------------------------------------------------------- units
+
+
+def test_rollout_loader_computes_stability_and_trees_near(tmp_path):
+    rows = [{"episode": 3, "seed": 7, "steps": 5, "success": True, "collision": "none", "path_cost": 1.0,
+             "stability": 0.9, "reached": 2}]
+    write_mcap(tmp_path / "r.mcap", rows, num_uavs=2)
+    rollout = load_rollouts(tmp_path / "r.mcap")
+    steps = rollout.steps
+    assert len(steps) == 6 * 2 and list(steps["step"].unique()) == list(range(6))
+    err = np.linalg.norm(steps[["x", "y", "z"]].to_numpy() - steps[["x_des", "y_des", "z_des"]].to_numpy(), axis=1)
+    np.testing.assert_allclose(steps["stability"], 1 / (1 + err))
+    trees = rollout.trees[3]
+    for _, r in steps.sample(5, random_state=0).iterrows():
+        assert r["trees_near"] == int((np.hypot(trees[:, 0] - r["x"], trees[:, 1] - r["y"]) <= 1.5).sum())
+    assert np.isnan(steps.loc[steps["step"] == 0, "reward"]).all()
+    assert rollout.episodes.loc[0, "success"] and rollout.episodes.loc[0, "trees"] == 40
+
+
+def test_first_to_lose_formation_picks_the_earliest_uav():
+    import pandas as pd
+
+    steps = pd.DataFrame({"group": "g", "job": "0", "episode": 0, "step": [0, 0, 1, 1, 2, 2], "uav": [0, 1] * 3,
+                          "error": [0.1, 0.2, 0.3, 0.6, 0.9, 0.7]})
+    first = stats.first_to_lose_formation(steps, threshold=0.5)
+    assert first[["uav", "step"]].values.tolist() == [[1, 1]]
+
+
+def test_newcombe_intervals():
+    # independent pairs (phi = 0) give the independent interval
+    diff, lo, hi = stats.newcombe_paired(25, 25, 25, 25)
+    assert diff == 0 and lo < 0 < hi
+    d2, lo2, hi2 = stats.newcombe_independent(50, 100, 50, 100)
+    assert math.isclose(lo, lo2) and math.isclose(hi, hi2)
+    # strongly correlated pairs: a narrower interval than if independent
+    diff, lo, hi = stats.newcombe_paired(80, 8, 2, 10)
+    _, ilo, ihi = stats.newcombe_independent(88, 100, 82, 100)
+    assert math.isclose(diff, 0.06) and lo < 0.06 < hi and hi - lo < ihi - ilo
+    assert -1 <= stats.newcombe_paired(0, 0, 10, 0)[1] and stats.newcombe_paired(10, 0, 0, 0)[0] == 0
+    d, lo, hi = stats.welch([1.0, 2.0, 3.0], [2.0, 3.0, 4.0])
+    assert d == -1 and lo < -1 < hi
