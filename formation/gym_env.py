@@ -58,7 +58,8 @@ class ForestEnv(gym.Env):
     ## Arguments
     ``learner`` (UAV index, default the formation centre), ``env``, ``reward``, ``apf``, ``heuristic``
     (dataclasses or dicts; ``heuristic=None`` adds no guidance), ``teammates`` (``apf`` or ``hover``),
-    ``split`` (``train`` or ``eval``), ``device``.
+    ``split`` (``train`` or ``eval``), ``device``, ``compile`` (the simulator's step: ``off``, ``auto``, ``on``;
+    compiling costs some 20 s once, then a step of this one env is several times faster).
     """
 
     metadata = {"render_modes": []}
@@ -66,7 +67,7 @@ class ForestEnv(gym.Env):
     def __init__(self, learner: int | None = None, env: EnvConfig | dict | None = None,
                  reward: RewardConfig | dict | None = None, apf: APFConfig | dict | None = None,
                  heuristic: HeuristicConfig | dict | None = None, teammates: str = "apf", split: str = "train",
-                 device: str = "cpu"):
+                 device: str = "cpu", compile: str = "off"):
         self.env_cfg, self.reward_cfg = _as(EnvConfig, env), _as(RewardConfig, reward)
         self.apf_cfg = _as(APFConfig, apf)
         self.heuristic_cfg = None if heuristic is None else _as(HeuristicConfig, heuristic)
@@ -81,7 +82,7 @@ class ForestEnv(gym.Env):
         watched = torch.zeros(self.env_cfg.num_uavs, dtype=torch.bool)
         watched[self.learner] = self.reward_cfg.collision_ends_episode
         self.sim = ForestSim(self.env_cfg, self.reward_cfg, 1, device=device, split=split, watched=watched,
-                             auto_reset=False)
+                             auto_reset=False, compile=compile)
         limit = np.float32(self.env_cfg.max_speed)
         self.action_space = gym.spaces.Box(-limit, limit, (3,), np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.sim.obs_dim,), np.float32)

@@ -1,0 +1,64 @@
+"""Fly a formation with a training run's exported ONNX policies alone: onnxruntime, no torch policy code.
+
+    python examples/fly_onnx.py RUN_DIR [--episodes 10] [--seed 0]
+
+Reads ``RUN_DIR/export/uav<i>.onnx`` (input ``obs``: (B, 33) float32; output ``actions``: (B, 3) m/s, the
+policy's mean action) and the run's world settings (the ``env`` section of ``RUN_DIR/config.yaml``), flies
+``episodes`` episodes of the evaluation split in the PettingZoo env (:mod:`formation.pettingzoo`), every UAV
+by its own ONNX policy, and prints each episode's outcome and the success rate. The episodes are those of
+``runners/evaluate.py controller=ppo run=RUN_DIR eval.seed=SEED``, so the two agree episode for episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import yaml
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from formation.pettingzoo import parallel_env  # noqa: E402
+
+
+def fly(run_dir: str | Path, episodes: int = 10, seed: int = 0) -> list[dict]:
+    """Fly ``episodes`` evaluation episodes of ``seed`` with the ONNX policies of ``run_dir``; one row each."""
+    run_dir = Path(run_dir)
+    env_options = yaml.safe_load((run_dir / "config.yaml").read_text())["env"]  # the run's world
+    zoo = parallel_env(env=env_options, split="eval")
+    pilots = {agent: ort.InferenceSession(str(run_dir / "export" / f"uav{i}.onnx"))
+              for i, agent in enumerate(zoo.possible_agents)}
+    rows = []
+    for k in range(episodes):
+        obs, _ = zoo.reset(seed=seed, options={"episode": k})
+        steps = 0
+        while zoo.agents:
+            actions = {a: pilots[a].run(["actions"], {"obs": obs[a][None].astype(np.float32)})[0][0]
+                       for a in zoo.agents}
+            obs, rewards, terminations, truncations, infos = zoo.step(actions)
+            steps += 1
+        info = next(iter(infos.values()))
+        crashed = [a for a, i in infos.items() if i["cause"] != "none"]
+        rows.append({"episode": k, "success": info["success"], "steps": steps, "timeout": any(truncations.values()),
+                     "collided": crashed})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dir", help="a finished training run (outputs/run/<time>)")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (split eval)")
+    args = parser.parse_args()
+    rows = fly(args.run_dir, args.episodes, args.seed)
+    for row in rows:
+        print(json.dumps(row))
+    print(f"success: {sum(r['success'] for r in rows)}/{len(rows)}")
+
+
+if __name__ == "__main__":
+    main()

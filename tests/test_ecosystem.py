@@ -1,0 +1,194 @@
+"""The project in the ecosystem: PettingZoo and Gymnasium APIs, exported policies under onnxruntime,
+TensorBoard logs, and ``python -m formation --help``."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import warnings
+from dataclasses import asdict
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+import formation  # noqa: F401 - registers formation/Forest-v0
+from formation.apf import APF
+from formation.chain import ChainTrainer, make_frozen_pilots
+from formation.config import ChainConfig, EnvConfig, EvalConfig, PPOConfig, RewardConfig, SimConfig, TrainConfig
+from formation.evaluate import run_episodes
+from formation.policies import load_policy, policy_forward
+
+ROOT = Path(__file__).resolve().parent.parent
+pettingzoo = pytest.importorskip("pettingzoo")
+ort = pytest.importorskip("onnxruntime")
+
+
+# ---------------------------------------------------------------- PettingZoo and Gymnasium
+def test_parallel_env_passes_pettingzoo_parallel_api_test():
+    from pettingzoo.test import parallel_api_test
+
+    from formation.pettingzoo import parallel_env
+
+    env = parallel_env(reward="ours")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        parallel_api_test(env, num_cycles=1000)
+    assert not [str(w.message) for w in caught if "agent" in str(w.message).lower()]
+    assert env.possible_agents == [f"uav_{i}" for i in range(9)]
+    assert env.observation_space("uav_0").shape == (33,) and env.action_space("uav_8").shape == (3,)
+    assert env.state().shape == env.state_space.shape == (9 * 33,)
+
+
+def test_aec_env_passes_pettingzoo_api_test():
+    from pettingzoo.test import api_test
+
+    from formation.pettingzoo import env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # PettingZoo warns about unbounded observation spaces
+        api_test(env(env={"num_uavs": 4, "pattern": "line"}), num_cycles=50)
+
+
+def test_parallel_env_flies_the_evaluation_episodes_of_the_batched_simulator():
+    """APF actions for every agent reproduce runners/evaluate.py's APF episodes, step count and outcome."""
+    from formation.pettingzoo import parallel_env
+
+    cfg = TrainConfig(env=EnvConfig(num_uavs=4, pattern="line", max_steps=120),
+                      eval=EvalConfig(episodes=3, batch_size=3, seed=5, progress=False))
+    reference = run_episodes(cfg, make_frozen_pilots(cfg, {}))
+    zoo = parallel_env(env=asdict(cfg.env), split="eval")
+    apf = APF(cfg.apf, cfg.env, 1, cfg.env.num_uavs, zoo.sim.device)
+    for row in reference:
+        obs, _ = zoo.reset(seed=5, options={"episode": row["episode"]})
+        apf.reset(torch.tensor([0]))
+        steps = 0
+        while zoo.agents:
+            act = apf.act(zoo.sim)[0].numpy()
+            obs, rewards, term, trunc, infos = zoo.step({a: act[i] for i, a in enumerate(zoo.agents)})
+            steps += 1
+        assert steps == row["steps"]
+        assert infos["uav_0"]["success"] == row["success"]
+        assert trunc["uav_0"] == row["timeout"]
+        assert set(rewards) == set(zoo.possible_agents)
+
+
+def test_each_agent_gets_its_own_reward_terms():
+    from formation.pettingzoo import parallel_env
+
+    zoo = parallel_env(reward="paper")
+    zoo.reset(seed=1)
+    rng = np.random.default_rng(0)
+    obs, rewards, _, _, infos = zoo.step({a: rng.uniform(-0.4, 0.4, 3).astype(np.float32) for a in zoo.agents})
+    for a in zoo.possible_agents:
+        assert rewards[a] == pytest.approx(sum(infos[a]["terms"].values()), abs=1e-5)
+    assert len({round(r, 6) for r in rewards.values()}) > 1  # different actions, different path costs
+
+
+def test_reward_presets_of_the_zoo_env_match_conf():
+    from formation.pettingzoo import reward_preset
+
+    for name in ("paper", "ours"):
+        raw = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "reward" / f"{name}.yaml"))
+        raw.pop("defaults", None)
+        assert asdict(reward_preset(name)) == asdict(RewardConfig(**raw))
+
+
+def test_gymnasium_id_still_passes_check_env():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make("formation/Forest-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env.unwrapped)
+
+
+# ---------------------------------------------------------------- exported policies
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """A tiny finished chain (3 UAVs, one stage each, observation normalisation on) with its exports."""
+    run_dir = tmp_path_factory.mktemp("run")
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=60),
+                      chain=ChainConfig(rounds=0, steps_per_stage=256, stage_eval_episodes=0),
+                      ppo=PPOConfig(num_envs=16, num_steps_per_env=8, obs_normalization=True, init_std=0.3),
+                      sim=SimConfig(compile="off"), eval=EvalConfig(episodes=3, batch_size=3, progress=False))
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    torch.set_num_threads(1)
+    ChainTrainer(cfg, run_dir, progress=False).run()
+    return run_dir
+
+
+def test_onnx_exports_give_the_torch_policy_actions(tiny_run):
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(512, 33, generator=gen) * 2.0
+    for u in range(3):
+        session = ort.InferenceSession(str(tiny_run / "export" / f"uav{u}.onnx"))
+        assert [i.name for i in session.get_inputs()] == ["obs"]
+        assert [o.name for o in session.get_outputs()] == ["actions"]
+        onnx_actions = np.concatenate([session.run(["actions"], {"obs": obs[i:i + 1].numpy()})[0]
+                                       for i in range(0, 64)])  # the export's batch size is fixed at 1
+        policy = load_policy(tiny_run / "policies" / f"uav{u}.pt", obs_dim=33)
+        assert float(policy["obs_std"].sub(1).abs().max()) > 1e-3  # the normaliser is really in play
+        torch_actions = policy_forward(policy, obs[:64])
+        np.testing.assert_allclose(onnx_actions, torch_actions.numpy(), atol=1e-5, rtol=0)
+        jit = torch.jit.load(str(tiny_run / "export" / f"uav{u}.pt"))
+        with torch.no_grad():
+            np.testing.assert_allclose(jit(obs).numpy(), policy_forward(policy, obs).numpy(), atol=1e-5, rtol=0)
+
+
+def test_fly_onnx_example_agrees_with_the_project_evaluation(tiny_run):
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        from fly_onnx import fly
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    rows = fly(tiny_run, episodes=3, seed=0)
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=60),
+                      eval=EvalConfig(episodes=3, batch_size=3, seed=0, progress=False))
+    policies = {u: load_policy(tiny_run / "policies" / f"uav{u}.pt") for u in range(3)}
+    reference = run_episodes(cfg, make_frozen_pilots(cfg, policies))
+    assert [(r["success"], r["steps"]) for r in rows] == [(r["success"], r["steps"]) for r in reference]
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "fly_onnx.py"), str(tiny_run), "--episodes", "1"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert re.search(r"^success: \d/1$", out.stdout, re.M)
+
+
+def test_readme_onnx_example_runs(tiny_run):
+    """The ```python block of the README that uses onnxruntime, run against the tiny run."""
+    readme = (ROOT / "README.md").read_text()
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if "InferenceSession" in b]
+    if not blocks:
+        pytest.skip("README has no ONNX example yet")
+    code, count = re.subn(r'^run = .*$', f"run = {str(tiny_run)!r}", blocks[0], count=1, flags=re.M)
+    assert count == 1, "the README example names its run dir on a line `run = ...`"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "success:" in out.stdout
+
+
+def test_tensorboard_reads_the_stage_logs(tiny_run):
+    from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
+
+    mux = EventMultiplexer().AddRunsFromDirectory(str(tiny_run / "stages"))  # what `tensorboard --logdir` does
+    mux.Reload()
+    runs = mux.Runs()
+    assert len(runs) == 3
+    tags = next(iter(runs.values()))["scalars"]
+    assert any("loss" in t.lower() for t in tags), tags
+
+
+# ---------------------------------------------------------------- command line
+def test_python_m_formation_help_lists_groups_and_presets():
+    out = subprocess.run([sys.executable, "-m", "formation", "--help"], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    for group in ("env", "reward", "ppo", "chain", "heuristic", "apf", "eval", "sim", "experiment"):
+        assert re.search(rf"^\s*{group}\b", out.stdout, re.M), group
+    for preset in ("paper", "ours", "ours_warm", "quick", "simultaneous_shared"):
+        assert f"experiment={preset}" in out.stdout
+    assert "runners/run.py" in out.stdout and "runners/evaluate.py" in out.stdout
