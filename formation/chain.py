@@ -34,6 +34,7 @@ from tqdm import tqdm
 from formation.apf import APF
 from formation.config import ChainConfig, Config, PPOConfig, TrainConfig
 from formation.controllers import Pilots
+from formation.imitation import apf_demonstrations, fit_actor
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
 from formation.policies import FrozenPolicies, load_policy, policy_from_actor, save_policy
@@ -140,6 +141,15 @@ def write_json(path: Path, data) -> None:
     os.replace(tmp, path)
 
 
+def _load_checkpoint(runner: StageRunner, path: Path, load_cfg: dict | None = None) -> None:
+    """Load an rsl-rl checkpoint; a truncated or foreign one is a RunError naming the file."""
+    try:
+        runner.load(str(path), load_cfg=load_cfg)
+    except Exception as err:  # noqa: BLE001 - truncated or foreign files raise many types
+        raise RunError(f"checkpoint {path} is unreadable or does not fit this run ({type(err).__name__}): "
+                       "delete it to redo its stage from the one before") from err
+
+
 def latest_checkpoint(stage_dir: Path) -> Path | None:
     found = [(int(m.group(1)), p) for p in stage_dir.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt",
                                                                                               p.name))]
@@ -161,6 +171,7 @@ class ChainTrainer:
         samples_per_step = cfg.ppo.num_envs * (1 if cfg.chain.mode == "chain" else cfg.env.num_uavs)
         self.iterations = max(1, math.ceil(cfg.chain.steps_per_stage / (samples_per_step * cfg.ppo.num_steps_per_env)))
         self.samples_per_iteration = samples_per_step * cfg.ppo.num_steps_per_env
+        self._demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -173,13 +184,15 @@ class ChainTrainer:
         for u in range(self.cfg.env.num_uavs):
             path = self.policy_dir / f"uav{u}.pt"
             if path.exists():
-                out[u] = load_policy(path, self.obs_dim)
+                out[u] = load_policy(path, self.obs_dim, num_uavs=self.cfg.env.num_uavs)
         return out
 
     # ------------------------------------------------------------------ running
     def run(self) -> None:
         self.policy_dir.mkdir(parents=True, exist_ok=True)
         state = self.state()
+        if not (self.run_dir / STATE_FILE).exists():  # from the first moment on, the dir holds a (resumable) run
+            write_json(self.run_dir / STATE_FILE, state)
         if state.get("stages") != len(self.stages):
             raise RunError(f"{self.run_dir} holds a run of {state.get('stages')} stages, this config plans "
                            f"{len(self.stages)}: resume it with its own config")
@@ -220,6 +233,8 @@ class ChainTrainer:
         def on_iteration(it: int, info: dict) -> None:
             nonlocal done_before
             done = it + 1
+            if done == warmup_until:
+                self._end_critic_warmup(runner)
             venv.progress = done / self.iterations
             row = self._train_row(stage, done, runner, venv, info, started)
             with open(self.run_dir / "train.jsonl", "a") as f:
@@ -234,11 +249,19 @@ class ChainTrainer:
         checkpoint = latest_checkpoint(stage_dir)
         previous = self._previous_checkpoint(stage)
         if checkpoint is not None:
-            runner.load(str(checkpoint))
+            _load_checkpoint(runner, checkpoint)
             done_before = runner.current_learning_iteration + 1
             bar.update(done_before)
         elif previous is not None:
-            runner.load(str(previous), load_cfg={"actor": True, "critic": True, "optimizer": True})
+            _load_checkpoint(runner, previous, load_cfg={"actor": True, "critic": True, "optimizer": True})
+        warmup_until = 0
+        if previous is None and stage.uav >= 0 and self.cfg.chain.imitation_steps > 0:
+            if checkpoint is None:
+                self._imitate(runner, stage)
+            warmup_until = self.cfg.chain.critic_warmup
+            if done_before < warmup_until:
+                self._start_critic_warmup(runner)
+        self._trim_log(stage, done_before)
         remaining = self.iterations - done_before
         if remaining > 0:
             runner.current_learning_iteration = done_before
@@ -248,13 +271,43 @@ class ChainTrainer:
         runner.save(str(stage_dir / "final.pt"))
         for old in stage_dir.glob("model_*.pt"):
             old.unlink()
-        policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation)
+        policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation) | {"num_uavs": cfg.env.num_uavs}
         for u in learners:
             save_policy(policy, self.policy_dir / f"uav{u}.pt")
         if self._last_stage_of(stage):
             self._export(runner, learners)
         self._stage_eval(stage, stage_dir)
         write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+
+    def _imitate(self, runner: StageRunner, stage: Stage) -> None:
+        """Fit the fresh actor to APF demonstrations (``chain.imitation_steps``), the same ones for every UAV."""
+        chain = self.cfg.chain
+        if self._demonstrations is None:
+            steps = max(1, math.ceil(chain.imitation_steps / self.cfg.ppo.num_envs))
+            self._demonstrations = apf_demonstrations(self.cfg, self.cfg.ppo.num_envs, steps,
+                                                      seed=self.cfg.seed * 100_003 + 50_000)
+        obs, actions = self._demonstrations
+        mse = fit_actor(runner.alg.actor, runner.alg.critic, obs, actions, chain.imitation_epochs,
+                        seed=self.cfg.seed * 100_003 + stage.index)
+        write_json(self.run_dir / "stages" / stage.name / "imitation.json",
+                   {"samples": len(obs), "epochs": chain.imitation_epochs, "mse": mse})
+        if self.progress:
+            tqdm.write(f"{stage.name}: fitted to {len(obs):,} APF samples, mse {mse:.5f} (m/s)^2")
+
+    @staticmethod
+    def _start_critic_warmup(runner: StageRunner) -> None:
+        """Freeze the actor so that the first PPO iterations train only the critic."""
+        runner.alg.actor.requires_grad_(False)
+        runner._warmup_lr = runner.alg.learning_rate
+
+    @staticmethod
+    def _end_critic_warmup(runner: StageRunner) -> None:
+        """Release the actor; the adaptive schedule raised the learning rate while the KL was zero, undo that."""
+        runner.alg.actor.requires_grad_(True)
+        lr = getattr(runner, "_warmup_lr", runner.alg.learning_rate)
+        runner.alg.learning_rate = lr
+        for group in runner.alg.optimizer.param_groups:
+            group["lr"] = lr
 
     def _run_independent_stage(self, stage: Stage) -> None:
         """Every UAV learns at once, each with its own rsl-rl PPO, on one shared simulator."""
@@ -266,7 +319,12 @@ class ChainTrainer:
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, Pilots(n, None), cfg.ppo.num_envs,
                              device=self.device, seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
         group = IndependentLearners(venv, cfg.ppo, self.device)
-        done_before = group.load_latest(stage_dir, self._previous_dir(stage))
+        try:
+            done_before = group.load_latest(stage_dir, self._previous_dir(stage))
+        except Exception as err:  # noqa: BLE001 - truncated or foreign checkpoints raise many types
+            raise RunError(f"a checkpoint of {stage_dir} or the stage before it is unreadable or does not fit "
+                           f"this run ({type(err).__name__})") from err
+        self._trim_log(stage, done_before)
         bar = tqdm(total=self.iterations, initial=done_before, unit="it", disable=not self.progress,
                    desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]")
         started = time.time()
@@ -286,11 +344,32 @@ class ChainTrainer:
         for old in stage_dir.glob("uav*/model_*.pt"):
             old.unlink()
         for u, runner in enumerate(group.runners):
-            save_policy(policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation), self.policy_dir / f"uav{u}.pt")
+            policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation) | {"num_uavs": n}
+            save_policy(policy, self.policy_dir / f"uav{u}.pt")
             if self._last_stage_of(stage):
                 self._export(runner, [u])
         self._stage_eval(stage, stage_dir)
         write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+
+    def _trim_log(self, stage: Stage, done_before: int) -> None:
+        """Drop the rows of ``train.jsonl`` that a (re)started stage will write again: rows of this stage past
+        its checkpoint, of later stages, and a line cut short by a kill; rewritten atomically."""
+        path = self.run_dir / "train.jsonl"
+        if not path.exists():
+            return
+        lines = path.read_text().splitlines()
+        kept = []
+        for line in lines:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if row["stage"] < stage.index or (row["stage"] == stage.index and row["iteration"] <= done_before):
+                kept.append(line)
+        if len(kept) != len(lines):
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text("".join(line + "\n" for line in kept))
+            os.replace(tmp, path)
 
     def _previous_dir(self, stage: Stage) -> Path | None:
         return None if stage.index == 0 else self.run_dir / "stages" / self.stages[stage.index - 1].name
@@ -321,12 +400,16 @@ class ChainTrainer:
     def _export(self, runner: StageRunner, learners: list[int]) -> None:
         """TorchScript and ONNX files of the final policies (rsl-rl's exporters), for use outside the project."""
         export = self.run_dir / "export"
+        staging = export / ".tmp"  # exported there, then renamed: no half-written file under a final name
         for name in ("torch.onnx", "onnx_ir", "onnxscript"):
             logging.getLogger(name).setLevel(logging.ERROR)
         for u in learners:
-            runner.export_policy_to_jit(str(export), f"uav{u}.pt")
+            runner.export_policy_to_jit(str(staging), f"uav{u}.pt")
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-                runner.export_policy_to_onnx(str(export), f"uav{u}.onnx")
+                runner.export_policy_to_onnx(str(staging), f"uav{u}.onnx")
+            # the ONNX graph names its external data file: move the data first, the graph last
+            for path in sorted(staging.glob(f"uav{u}.*"), key=lambda p: p.suffix == ".onnx"):
+                os.replace(path, export / path.name)
 
     def _train_row(self, stage: Stage, done: int, runner: StageRunner | IndependentLearners, venv: LearnerVecEnv,
                    info: dict, started: float) -> dict:

@@ -188,6 +188,8 @@ class EvalConfig:
     """Episodes simulated at once."""
     progress: bool = True
     """Show a progress bar."""
+    rollouts: bool = True
+    """Write every episode to ``rollouts.mcap`` and ``rollouts.rrd`` in the run dir (docs/rollout-format.md)."""
 
 
 @dataclass
@@ -260,6 +262,13 @@ class ChainConfig:
     """Episodes of the quick evaluation after each stage (ours)."""
     warm_start: bool = False
     """A UAV's first stage starts from the weights of the policy trained last (ours; paper: from scratch)."""
+    imitation_steps: int = 0
+    """APF demonstration env steps (num_envs x steps; each step gives every UAV's sample) the actor's mean is
+    fitted to before a UAV's first stage (ours; 0 = off, the paper's start from scratch)."""
+    imitation_epochs: int = 10
+    """Passes over the demonstrations when fitting (ours)."""
+    critic_warmup: int = 0
+    """PPO iterations at the start of an imitated stage in which only the critic learns (ours)."""
 
 
 @dataclass
@@ -408,8 +417,8 @@ def validate_eval(ev: EvalConfig, prefix: str = "eval") -> None:
         raise ConfigError(f"{prefix}.episodes", f"must be at least 1, got {ev.episodes}")
     if ev.batch_size < 1:
         raise ConfigError(f"{prefix}.batch_size", f"must be at least 1, got {ev.batch_size}")
-    if ev.seed < 0:
-        raise ConfigError(f"{prefix}.seed", f"must be zero or positive, got {ev.seed}")
+    if not 0 <= ev.seed < 2**32:  # rng hashes the seed's low 32 bits: larger seeds would repeat smaller ones
+        raise ConfigError(f"{prefix}.seed", f"must be in [0, 2**32), got {ev.seed}")
     _choice(f"{prefix}.split", ev.split, SPLITS)
 
 
@@ -460,6 +469,9 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
             raise ConfigError(f"{prefix}.order", f"names UAV {twice} twice")
         if not chain.order:
             raise ConfigError(f"{prefix}.order", "must name at least one UAV")
+    for key in ("imitation_steps", "imitation_epochs", "critic_warmup"):
+        if getattr(chain, key) < 0:
+            raise ConfigError(f"{prefix}.{key}", f"must be zero or positive, got {getattr(chain, key)}")
 
 
 def validate(cfg: Config) -> None:
@@ -474,3 +486,6 @@ def validate(cfg: Config) -> None:
         validate_ppo(cfg.ppo)
     if isinstance(getattr(cfg, "chain", None), ChainConfig):
         validate_chain(cfg.chain, cfg.env.num_uavs)
+    seed = getattr(cfg, "seed", None)
+    if seed is not None and not 0 <= seed < 2**32:  # the training episode stream hashes its low 32 bits
+        raise ConfigError("seed", f"must be in [0, 2**32), got {seed}")

@@ -20,7 +20,7 @@ def run_evaluate(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
                           text=True, cwd=cwd, timeout=300)
 
 
-@pytest.mark.parametrize("group", sorted(p.name for p in (ROOT / "conf").iterdir() if p.is_dir()))
+@pytest.mark.parametrize("group", sorted(p.name for p in (ROOT / "conf").iterdir() if p.is_dir() and p.name != "hydra"))
 def test_every_option_of_every_group_composes_and_validates(group):
     options = sorted((ROOT / "conf" / group).glob("*.yaml"))
     assert options
@@ -87,7 +87,7 @@ def test_too_many_trees_for_the_rejection_rules():
     ("ppo.num_envs=0", "ppo.num_envs"),
     ("ppo.gamma=1.5", "ppo.gamma"),
     ("ppo.hidden_dims=[]", "ppo.hidden_dims"),
-    ("experiment=nonsense", "available: no_heuristic, ours, ours_warm, paper"),
+    ("experiment=nonsense", "available: no_heuristic, ours, ours_imitation, ours_warm, paper"),
 ])
 def test_training_values_are_checked_too(override, key, capsys):
     with pytest.raises(SystemExit):

@@ -200,3 +200,36 @@ def test_warm_start_begins_a_uav_from_the_policy_trained_before_it(tmp_path):
     assert warm._previous_checkpoint(second) == tmp_path / "warm" / "stages" / first.name / "final.pt"
     assert warm._previous_checkpoint(warm.stages[2]).parent.name == first.name  # refinement: its own weights
     assert third.uav == first.uav and cold._previous_checkpoint(second) is None
+
+
+def test_imitation_fits_the_apf_and_critic_warmup_freezes_only_the_actor():
+    from formation.chain import ChainTrainer, StageRunner
+    from formation.imitation import apf_demonstrations, fit_actor
+
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=40), ppo=PPOConfig(num_envs=8, num_steps_per_env=4,
+                                                                                  obs_normalization=True))
+    obs, actions = apf_demonstrations(cfg, num_envs=8, steps=40, seed=3)
+    assert obs.shape == (8 * 3 * 40, 33) and actions.shape == (8 * 3 * 40, 3)
+    assert actions.abs().max() <= cfg.env.max_speed + 1e-6 and actions.abs().mean() > 0.05  # the APF flies
+
+    pilots = Pilots(3, APF(APFConfig(), cfg.env, 8, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 8)
+    runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, "cpu")
+    actor, critic = runner.alg.actor, runner.alg.critic
+    td = TensorDict({"policy": obs}, batch_size=[len(obs)])
+    before = torch.nn.functional.mse_loss(actor(td), actions).item()
+    after = fit_actor(actor, critic, obs, actions, epochs=40, seed=0, batch_size=256)
+    assert after < before / 4, (before, after)  # the actor's mean now imitates the APF
+    torch.testing.assert_close(actor.obs_normalizer.mean.view(-1), obs.mean(0), atol=1e-4, rtol=1e-4)
+
+    actor_w = [p.clone() for p in actor.parameters()]
+    critic_w = [p.clone() for p in critic.parameters()]
+    lr = runner.alg.learning_rate
+    ChainTrainer._start_critic_warmup(runner)
+    runner.learn(2)
+    assert all(torch.equal(a, b) for a, b in zip(actor_w, actor.parameters(), strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(critic_w, critic.parameters(), strict=True))
+    ChainTrainer._end_critic_warmup(runner)
+    assert runner.alg.learning_rate == lr and all(g["lr"] == lr for g in runner.alg.optimizer.param_groups)
+    runner.learn(1)
+    assert not all(torch.equal(a, b) for a, b in zip(actor_w, actor.parameters(), strict=True))

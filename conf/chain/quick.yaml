@@ -15,3 +15,9 @@ rounds: 1
 stage_eval_episodes: 50
 # a UAV's first stage starts from the weights of the policy trained last, bool (ours; paper: from scratch)
 warm_start: false
+# APF demonstration env steps the actor is fitted to before a UAV's first stage, count (ours; 0 = off: from scratch)
+imitation_steps: 0
+# passes over the demonstrations when fitting, count (ours)
+imitation_epochs: 10
+# PPO iterations at the start of an imitated stage in which only the critic learns, count (ours)
+critic_warmup: 0
