@@ -38,6 +38,8 @@ NOT_AN_ARM = ("resume", "overwrite", "eval.progress", "run")
 """Override keys that never define an arm (bookkeeping, or the run dir an evaluation reads)."""
 SENSING_RADIUS = 1.5
 """Horizontal distance within which a tree counts as near a UAV, m (the observation's sensing radius)."""
+JOB_PARTS = ("eval", "stages", "policies", "export")
+"""Subdirs that are parts of a training job, not jobs of their own."""
 REFERENCE_NAMES = ("paper", "chain")
 """Arm names taken as the reference of the ablation comparison when none is given."""
 
@@ -142,7 +144,8 @@ def find_job_dirs(root: Path) -> list[Path]:
         path = Path(dirpath)
         if _is_job(path):
             found.append(path)
-            dirnames[:] = []  # a job's own subdirs (eval/, stages/) are parts of it
+            # a job's own subdirs (eval/, stages/, ...) are parts of it; others may hold more jobs (results/<arm>/seed1)
+            dirnames[:] = [d for d in dirnames if d not in JOB_PARTS and not d.startswith(".")]
         else:
             dirnames[:] = [d for d in dirnames if not d.startswith(".")]
     return sorted(found, key=_natural)

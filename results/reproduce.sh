@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# Regenerate results/: every arm of the paper's Table 2 and our ablations, at the paper's budget, on
+# evaluation episodes never used for training or tuning (eval split, seed 2), then the report.
+#
+#   bash results/reproduce.sh                  # every arm, seeds 0 1 2 (hours on a 2-core CPU)
+#   ARMS="chain_paper chain_best" SEEDS="0" bash results/reproduce.sh   # a subset
+#   SMOKE=1 bash results/reproduce.sh          # tiny sizes, into /tmp: checks the pipeline in a minute
+#
+# Resumable: a finished job is skipped, a killed one continues (resume=true). Full run dirs (checkpoints,
+# TensorBoard events, MCAP/RRD recordings) stay under outputs/reproduce/; the small files are copied to
+# results/<arm>/ (first seed) and results/<arm>/seed<S>/ (the others); the APF flew the same episodes in every
+# job (the report counts it once). Wall-clock per job: results/timings.tsv.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+EXTRA=()
+if [[ -n "${SMOKE:-}" ]]; then
+  RUNS=/tmp/reproduce-smoke/runs OUT=/tmp/reproduce-smoke/results EPISODES=6 SEEDS=${SEEDS:-0}
+  EXTRA=(env.num_uavs=3 chain.steps_per_stage=512 chain.rounds=1 ppo.num_envs=32 ppo.num_steps_per_env=8
+         chain.stage_eval_episodes=0 eval.batch_size=6 env.max_steps=60 sim.compile=off)
+fi
+SEEDS=${SEEDS:-0 1 2}
+EVAL_SEED=${EVAL_SEED:-2}     # seed 0 of the eval split tuned the probes; seed 1 compared presets; 2 is fresh
+EPISODES=${EPISODES:-1000}
+RUNS=${RUNS:-outputs/reproduce}
+OUT=${OUT:-results}
+
+# arm name -> overrides (see README "Results" for what each one is)
+declare -A ARM=(
+  [chain_paper]="experiment=paper"
+  [no_heuristic]="experiment=no_heuristic"
+  [simultaneous_shared]="experiment=simultaneous_shared"
+  [simultaneous_independent]="experiment=simultaneous_independent"
+  [chain_ours]="experiment=ours"
+  [chain_best]="experiment=ours_imitation"
+  [best_no_heuristic]="experiment=ours_imitation heuristic=off"
+  [ours_shared]="experiment=ours chain.mode=simultaneous_shared"
+  [ours_independent]="experiment=ours chain.mode=simultaneous_independent"
+)
+ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
+       simultaneous_independent ours_independent"
+ARMS=${ARMS:-$ORDER}
+mkdir -p "$OUT"
+[[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
+
+copy_small() {  # the files a reader needs, without checkpoints or recordings
+  local src=$1 dst=$2
+  mkdir -p "$dst/policies" "$dst/eval/ppo" "$dst/eval/apf"
+  cp "$src"/{config.yaml,run.json,state.json,train.jsonl} "$dst/"
+  cp "$src"/policies/*.pt "$dst/policies/"
+  for c in ppo apf; do cp "$src"/eval/$c/{metrics.json,episodes.jsonl} "$dst/eval/$c/"; done
+}
+
+for arm in $ARMS; do
+  [[ -n "${ARM[$arm]+x}" ]] || { echo "error: unknown arm $arm (known: $ORDER)" >&2; exit 2; }
+  for seed in $SEEDS; do
+    dir="$RUNS/$arm/seed$seed"
+    dst="$OUT/$arm"; [[ "$seed" == "$(echo $SEEDS | cut -d' ' -f1)" ]] || dst="$OUT/$arm/seed$seed"
+    # shellcheck disable=SC2206
+    args=(${ARM[$arm]} seed="$seed" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" "${EXTRA[@]}")
+    [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *imitation* ]] && args+=(chain.imitation_steps=640)
+    if [[ -f "$dir/eval/ppo/metrics.json" ]]; then
+      echo "== $arm seed $seed: done, kept"
+    else
+      resume=(); [[ -f "$dir/state.json" ]] && resume=(resume=true)
+      echo "== $arm seed $seed: $PY runners/run.py ${args[*]} ${resume[*]}"
+      start=$(date +%s)
+      $PY runners/run.py "${args[@]}" "${resume[@]}" hydra.run.dir="$dir"
+      printf "%s\t%s\t%s\t%s\n" "$arm" "$seed" "$(( $(date +%s) - start ))" "runners/run.py ${args[*]}" >> "$OUT/timings.tsv"
+    fi
+    copy_small "$dir" "$dst"
+  done
+done
+
+echo "== report"
+$PY -m analysis.report "$OUT" --out "$OUT/report" --reference paper --no-stills
