@@ -38,6 +38,7 @@ from formation.imitation import apf_demonstrations, fit_actor
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
 from formation.policies import FrozenPolicies, load_policy, policy_from_actor, save_policy
+from formation.rollouts import TrainingRecorder, World, run_metadata
 from formation.sim import ForestSim
 
 STATE_FILE = "state.json"
@@ -230,9 +231,13 @@ class ChainTrainer:
         started = time.time()
         done_before = 0
 
+        recorder = self._recorder(venv, stage)
+
         def on_iteration(it: int, info: dict) -> None:
             nonlocal done_before
             done = it + 1
+            if recorder is not None and done % cfg.chain.rollout_every == 0:
+                recorder.arm()  # iteration ``done`` (0-based) is a sampled one
             if done == warmup_until:
                 self._end_critic_warmup(runner)
             venv.progress = done / self.iterations
@@ -263,11 +268,15 @@ class ChainTrainer:
                 self._start_critic_warmup(runner)
         self._trim_log(stage, done_before)
         remaining = self.iterations - done_before
+        if recorder is not None and done_before % cfg.chain.rollout_every == 0:
+            recorder.arm()
         if remaining > 0:
             runner.current_learning_iteration = done_before
             with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl announces where it stores the git diff
                 runner.learn(remaining)
         bar.close()
+        if recorder is not None:
+            recorder.write(stage_dir, self._rollout_metadata())
         runner.save(str(stage_dir / "final.pt"))
         for old in stage_dir.glob("model_*.pt"):
             old.unlink()
@@ -278,6 +287,22 @@ class ChainTrainer:
             self._export(runner, learners)
         self._stage_eval(stage, stage_dir)
         write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+
+    def _recorder(self, venv: LearnerVecEnv, stage: Stage) -> TrainingRecorder | None:
+        """With ``chain.rollout_every`` > 0, a recorder of env 0's episodes attached to ``venv``; else None."""
+        if self.cfg.chain.rollout_every <= 0:
+            return None
+        sim = venv.sim
+        venv.recorder = TrainingRecorder(World.from_env(self.cfg.env), sim.offsets.detach().cpu().numpy(),
+                                         venv.pilots.names(), self.cfg.seed * 100_003 + stage.index)
+        return venv.recorder
+
+    def _rollout_metadata(self) -> dict[str, str]:
+        """The MCAP ``run`` metadata of a stage's rollouts: the run's config.yaml and run.json's git commit."""
+        config = self.run_dir / "config.yaml"
+        meta = self.run_dir / "run.json"
+        commit = json.loads(meta.read_text()).get("git_commit", "unknown") if meta.exists() else "unknown"
+        return run_metadata(config.read_text() if config.exists() else "", commit)
 
     def _imitate(self, runner: StageRunner, stage: Stage) -> None:
         """Fit the fresh actor to APF demonstrations (``chain.imitation_steps``), the same ones for every UAV."""
@@ -328,8 +353,11 @@ class ChainTrainer:
         bar = tqdm(total=self.iterations, initial=done_before, unit="it", disable=not self.progress,
                    desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]")
         started = time.time()
+        recorder = self._recorder(venv, stage)
         for done in range(done_before + 1, self.iterations + 1):
             venv.progress = done / self.iterations
+            if recorder is not None and (done - 1) % cfg.chain.rollout_every == 0:
+                recorder.arm()
             info = group.iteration()
             row = self._train_row(stage, done, group, venv, info, started)
             with open(self.run_dir / "train.jsonl", "a") as f:
@@ -340,6 +368,8 @@ class ChainTrainer:
             if done % cfg.ppo.save_interval == 0:
                 group.save(stage_dir, f"model_{done - 1}.pt")
         bar.close()
+        if recorder is not None:
+            recorder.write(stage_dir, self._rollout_metadata())
         group.save(stage_dir, "final.pt")
         for old in stage_dir.glob("uav*/model_*.pt"):
             old.unlink()

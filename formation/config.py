@@ -269,6 +269,8 @@ class ChainConfig:
     """Passes over the demonstrations when fitting (ours)."""
     critic_warmup: int = 0
     """PPO iterations at the start of an imitated stage in which only the critic learns (ours)."""
+    rollout_every: int = 0
+    """Log env 0's episodes to stages/<stage>/rollouts.mcap|.rrd every K PPO iterations; 0 = off (ours)."""
 
 
 @dataclass
@@ -469,7 +471,7 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
             raise ConfigError(f"{prefix}.order", f"names UAV {twice} twice")
         if not chain.order:
             raise ConfigError(f"{prefix}.order", "must name at least one UAV")
-    for key in ("imitation_steps", "imitation_epochs", "critic_warmup"):
+    for key in ("imitation_steps", "imitation_epochs", "critic_warmup", "rollout_every"):
         if getattr(chain, key) < 0:
             raise ConfigError(f"{prefix}.{key}", f"must be zero or positive, got {getattr(chain, key)}")
 

@@ -82,6 +82,8 @@ class LearnerVecEnv(VecEnv):
         self.stats = EpisodeStats(self.device)
         self.timing = {"sim": 0.0, "teammates": 0.0}
         self._idx = torch.tensor(self.learners, device=self.device)
+        self.recorder = None
+        """A :class:`formation.rollouts.TrainingRecorder` of env 0's episodes, or None (off: no cost)."""
 
     @property
     def episode_length_buf(self) -> torch.Tensor:
@@ -106,7 +108,11 @@ class LearnerVecEnv(VecEnv):
         full = self.pilots.actions(sim, request)
         t1 = time.perf_counter()
         start, targets = st.pos[:, self._idx].clone(), st.targets[:, self._idx].clone()
+        if self.recorder is not None:
+            self.recorder.before_step(sim)
         result = sim.step(full)
+        if self.recorder is not None:
+            self.recorder.after_step(sim, result, full)
         # the end-of-step position of envs that reset is gone from the state: rebuild it from the executed
         # velocity (the simulator computes p_new = p_old + dt * clip(a) the same way)
         executed, _ = clip_action(full[:, self._idx], sim.params.max_speed, sim.params.ball)

@@ -7,6 +7,7 @@ The field-by-field contract of both files is ``docs/rollout-format.md``. Pieces:
   both, writes under temporary names and renames them when finished (a killed run leaves only ``*.part``);
 - :class:`RolloutRecorder` is the :class:`formation.evaluate.EpisodeHook` that buffers the steps of a batch
   as tensors and hands whole episodes to the writer at the end of the batch;
+- :class:`TrainingRecorder` follows env 0's episodes in training (``chain.rollout_every``) for the same writers;
 - :func:`read_mcap` rebuilds episodes from an MCAP file alone (``runners/replay.py --from-mcap``).
 
 Speed: an evaluation of 1000 episodes writes about 275 k steps. The ``/uav/state`` and per-step ``/scene``
@@ -267,8 +268,9 @@ def _vecs(count: int, dim: int, number: str) -> str:
     return "[" + ",".join([inner] * count) + "]"
 
 
-# decimals of the numbers of /uav/state: positions and velocities to 1 mm (/s), rewards to 1e-4, time to 1 ms
-_POS, _VEL, _REW, _TIME = 3, 3, 4, 3
+# decimals of the numbers of /uav/state: positions and velocities to 1 mm (/s), rewards to 1e-4, time to 1 ms;
+# the spheres of the per-step /scene (display only) to 1 cm
+_POS, _VEL, _REW, _TIME, _SCENE_POS = 3, 3, 4, 3, 2
 _EP_DIGITS, _STEP_DIGITS, _NS_DIGITS = 9, 6, 9
 
 
@@ -287,10 +289,10 @@ def _state_template(n: int) -> _Template:
     return _Template(
         f'{{"episode":{_h(_EP_DIGITS)},"step":{_h(_STEP_DIGITS)},"time":{_w(_TIME)},'
         f'"position":{_vecs(n, 3, p)},"velocity":{_vecs(n, 3, v)},"desired":{_vecs(n, 3, p)},'
-        f'"leader":[{",".join([p] * 3)}],"reward":[{",".join([r] * n)}],"terms":{_vecs(n, 4, r)},'
+        f'"reward":[{",".join([r] * n)}],"terms":{_vecs(n, 4, r)},'
         f'"collided":[{",".join([_h(_BOOL.shape[1])] * n)}],"cause":[{",".join([_h(_CAUSE.shape[1])] * n)}]}}',
         [(1, 1, _EP_DIGITS), (1, 1, _STEP_DIGITS), (1, 1, _nw(_TIME)), (n, 3, pw), (n, 3, vw), (n, 3, pw),
-         (1, 3, pw), (1, n, rw), (n, 4, rw), (1, n, _BOOL.shape[1]), (1, n, _CAUSE.shape[1])])
+         (1, n, rw), (n, 4, rw), (1, n, _BOOL.shape[1]), (1, n, _CAUSE.shape[1])])
 
 
 def _pose(x: str, y: str, z: str) -> str:
@@ -309,12 +311,12 @@ def _entity(stamp: str, ident: str, spheres: str = "", cylinders: str = "") -> s
 
 
 def _scene_template(n: int, uav_radius: float) -> _Template:
-    p, size = _w(_POS), 2 * uav_radius
+    p, size = _w(_SCENE_POS), 2 * uav_radius
     spheres = ",".join(f'{{"pose":{_pose(p, p, p)},"size":{{"x":{size},"y":{size},"z":{size}}},'
                        f'"color":{_color(c)}}}' for c in uav_colors(n))
     stamp = f'{{"sec":{_h(_NS_DIGITS + 1)},"nsec":{_h(_NS_DIGITS)}}}'
     return _Template(f'{{"deletions":[],"entities":[{_entity(stamp, "uavs", spheres=spheres)}]}}',
-                     [(1, 1, _NS_DIGITS + 1), (1, 1, _NS_DIGITS), (n, 3, _nw(_POS))])
+                     [(1, 1, _NS_DIGITS + 1), (1, 1, _NS_DIGITS), (n, 3, _nw(_SCENE_POS))])
 
 
 def _stamp(ns: int) -> dict:
@@ -359,7 +361,7 @@ START_SCHEMA = _schema("formation.EpisodeStart", {
     "controllers": _arr(_STR)})
 STATE_SCHEMA = _schema("formation.UavState", {
     "episode": _INT, "step": _INT, "time": _NUM, "position": _arr(_VEC3), "velocity": _arr(_VEC3),
-    "desired": _arr(_VEC3), "leader": _VEC3, "reward": {"type": ["array", "null"], "items": _NUMN},
+    "desired": _arr(_VEC3), "reward": {"type": ["array", "null"], "items": _NUMN},
     "terms": {"type": ["array", "null"], "items": _arr(_NUMN, 4)}, "collided": _arr(_BOOLT),
     "cause": _arr({"enum": list(CAUSES)})})
 END_SCHEMA = _schema("formation.EpisodeEnd", {
@@ -539,7 +541,6 @@ class McapWriter:
         start = np.repeat(np.array(t0, np.int64), counts)
         pos = np.concatenate([ep.position[1:] for ep in episodes]).reshape(m, -1)
         vel = np.concatenate([ep.velocity[1:] for ep in episodes]).reshape(m, -1)
-        lead = np.concatenate([ep.leader[1:] for ep in episodes])
         des = np.concatenate([ep.desired[1:] for ep in episodes]).reshape(m, -1)
         terms = np.concatenate([ep.terms[1:] for ep in episodes])
         cause = np.concatenate([ep.cause[1:] for ep in episodes])
@@ -547,16 +548,16 @@ class McapWriter:
         f_pos, b1 = _fixed_float(pos, _POS)
         f_vel, b2 = _fixed_float(vel, _VEL)
         f_des, b3 = _fixed_float(des, _POS)
-        f_lead, b4 = _fixed_float(lead, _POS)
         f_rew, b5 = _fixed_float(terms.sum(-1), _REW)
         f_terms, b6 = _fixed_float(terms.reshape(m, -1), _REW)
         states = state_t.fill([_fixed_int(ep_idx[:, None], _EP_DIGITS), _fixed_int(step[:, None], _STEP_DIGITS),
-                               f_time, f_pos, f_vel, f_des, f_lead, f_rew, f_terms,
+                               f_time, f_pos, f_vel, f_des, f_rew, f_terms,
                                _BOOL[(cause != 0).astype(np.int64)].reshape(m, -1), _CAUSE[cause].reshape(m, -1)])
         ns = start + step * self._dt_ns
+        f_spos, b7 = _fixed_float(pos, _SCENE_POS)
         scenes = scene_t.fill([_fixed_int((ns // 1_000_000_000)[:, None], _NS_DIGITS + 1),
-                               _fixed_int((ns % 1_000_000_000)[:, None], _NS_DIGITS), f_pos])
-        bad = np.flatnonzero(b0 | b1 | b2 | b3 | b4 | b5 | b6 | (ep_idx >= 10**_EP_DIGITS))
+                               _fixed_int((ns % 1_000_000_000)[:, None], _NS_DIGITS), f_spos])
+        bad = np.flatnonzero(b0 | b1 | b2 | b3 | b5 | b6 | b7 | (ep_idx >= 10**_EP_DIGITS))
         if len(bad):
             first = np.cumsum([0] + counts[:-1])
             which = np.searchsorted(first, bad, side="right") - 1
@@ -596,8 +597,8 @@ class McapWriter:
         size = 2 * self.world.uav_radius
         spheres = [{"pose": _pose_dict(*p), "size": {"x": size, "y": size, "z": size},
                     "color": {"r": round(c[0], 3), "g": round(c[1], 3), "b": round(c[2], 3), "a": 1}}
-                   for p, c in zip(_round(ep.position[t]), (uav_colors(ep.position.shape[1]) / 255.0).tolist(),
-                                   strict=True)]
+                   for p, c in zip(_round(ep.position[t], _SCENE_POS),
+                                   (uav_colors(ep.position.shape[1]) / 255.0).tolist(), strict=True)]
         return {"deletions": [], "entities": [_entity_dict(_stamp(ns), "uavs", spheres)]}
 
     def close(self) -> None:
@@ -620,7 +621,7 @@ def _state_dict(ep: Episode, t: int, dt: float) -> dict:
     """One /uav/state message as a dict (the slow path: step 0 and values the fixed widths cannot hold)."""
     cause = ep.cause[t].tolist()
     return {"episode": ep.episode, "step": t, "time": round(t * dt, 6), "position": _round(ep.position[t]),
-            "velocity": _round(ep.velocity[t]), "desired": _round(ep.desired[t]), "leader": _round(ep.leader[t]),
+            "velocity": _round(ep.velocity[t]), "desired": _round(ep.desired[t]),
             "reward": None if t == 0 else _round(ep.terms[t].sum(-1), _REW),
             "terms": None if t == 0 else _round(ep.terms[t], _REW),
             "collided": [c != 0 for c in cause], "cause": [CAUSES[c] for c in cause]}
@@ -656,22 +657,58 @@ def _groups(episodes: list[Episode], max_steps: int) -> list[list[Episode]]:
 
 
 # ---------------------------------------------------------------------------------------------- Rerun
-def blueprint(episode: int | None):
-    """The default Rerun blueprint: the 3D view of one episode beside its reward terms and stability."""
+SERIES = (*TERMS, "stability")
+"""Scalar components of an episode's ``scalars`` entity in the .rrd, N instances (UAVs) per step each."""
+
+
+def blueprint(episode: int | None, num_uavs: int = 9):
+    """The default Rerun blueprint: the 3D view of one episode beside its reward terms and stability.
+
+    The five series share one entity, ``<episode>/scalars``, one Scalar component each; every time-series view
+    maps the SeriesLines visualizer's ``Scalars:scalars`` input to its own component (a component mapping, an
+    experimental Rerun feature, rerun-sdk 0.41.x pinned) and names the N lines ``uav i`` in the UAV colours.
+    """
+    import rerun as rr
     import rerun.blueprint as rrb
+    from rerun.blueprint.encodings import ComponentSourceKind, VisualizerComponentMapping
 
     root = episode_path(episode) if episode is not None else "/"
-    series = [rrb.TimeSeriesView(origin=f"{root}/{name}", name=name) for name in (*TERMS, "stability")]
+    lines = rr.SeriesLines(names=[f"uav {i}" for i in range(num_uavs)], colors=uav_colors(num_uavs))
+    series = []
+    for name in SERIES:
+        if episode is None:
+            series.append(rrb.TimeSeriesView(origin=root, name=name))
+            continue
+        mapping = VisualizerComponentMapping("Scalars:scalars", ComponentSourceKind.SourceComponent,
+                                             source_component=name)
+        series.append(rrb.TimeSeriesView(origin=f"{root}/scalars", contents="$origin", name=name,
+                                         overrides={f"{root}/scalars": lines.visualizer(mappings=[mapping])}))
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Spatial3DView(origin=root, name=f"episode {episode}" if episode is not None else "3D"),
                        rrb.Vertical(*series), column_shares=[3, 2]),
         rrb.TimePanel(timeline="step"), collapse_panels=True)
 
 
+class _Column:
+    """A component column with a given descriptor and arrow array (what ``send_columns`` asks of a column)."""
+
+    def __init__(self, descriptor, array):
+        self.descriptor, self.array = descriptor, array
+
+    def component_descriptor(self):
+        return self.descriptor
+
+    def as_arrow_array(self):
+        return self.array
+
+
 class RrdWriter:
     """Writes episodes to one Rerun recording, one entity subtree per episode (``/episodes/0042/...``).
 
     Bulk data goes through ``send_columns`` on the timelines ``step`` (sequence) and ``time`` (duration, s).
+    Size: every chunk row costs about 28 bytes (row id, two time values, list offsets), so an episode has as
+    few chunks and rows as its content allows: 5 static chunks (trees, targets, trail, UAV colours, formation
+    points) and 3 temporal ones (UAV positions, the leader's transform, the five scalar series in one entity).
     """
 
     def __init__(self, path: Path, world: World, first_episode: int | None = 0, recording_id: str | None = None):
@@ -695,24 +732,27 @@ class RrdWriter:
             self.write_episode(ep)
 
     def write_episode(self, ep: Episode) -> None:
+        import pyarrow as pa
+
         rr, rec, w = self.rr, self.rec, self.world
         root, n, s = episode_path(ep.episode), ep.position.shape[1], ep.steps
         colors = uav_colors(n)
+        black = np.zeros((1, 3), np.uint8)
         h = w.tree_height
         trees = np.concatenate([ep.trees, np.full((len(ep.trees), 1), h / 2)], axis=1)
         count = len(trees)
         rec.log(f"{root}/trees", rr.Cylinders3D(lengths=np.full(count, h), radii=np.full(count, w.tree_radius),
                                                 centers=trees, colors=[115, 77, 38]), static=True)
-        rec.log(f"{root}/targets", rr.Points3D(ep.targets, radii=w.reach_radius, colors=colors), static=True)
-        rec.log(f"{root}/leader_target", rr.Points3D(ep.leader_target[None], radii=0.06, colors=[0, 0, 0]),
-                static=True)
+        rec.log(f"{root}/targets", rr.Points3D(np.concatenate([ep.targets, ep.leader_target[None]]),
+                                               radii=np.r_[np.full(n, w.reach_radius), 0.06],
+                                               colors=np.concatenate([colors, black])), static=True)
         keep = np.unique(np.r_[np.arange(0, s + 1, TRAIL_EVERY), s])  # every few steps and the last
         rec.log(f"{root}/trail", rr.LineStrips3D(ep.position[keep].transpose(1, 0, 2), colors=colors, radii=0.01),
                 static=True)
         rec.log(f"{root}/uavs", rr.Points3D.from_fields(radii=np.full(n, w.uav_radius), colors=colors), static=True)
-        rec.log(f"{root}/formation/leader", rr.Points3D([[0.0, 0.0, 0.0]], radii=0.05, colors=[0, 0, 0]),
-                static=True)
-        rec.log(f"{root}/formation/slots", rr.Points3D(ep.offsets, radii=0.03, colors=colors), static=True)
+        rec.log(f"{root}/formation", rr.Points3D(np.concatenate([np.zeros((1, 3)), ep.offsets]),
+                                                 radii=np.r_[0.05, np.full(n, 0.03)],
+                                                 colors=np.concatenate([black, colors])), static=True)
         full = self._index(0, s)
         sizes = np.full(s + 1, n)
         rec.send_columns(f"{root}/uavs", indexes=full,
@@ -720,14 +760,14 @@ class RrdWriter:
         rec.send_columns(f"{root}/formation", indexes=full, columns=rr.Transform3D.columns(translation=ep.leader))
         if s == 0:
             return
-        later = self._index(1, s)
-        sizes = np.full(s, n)
-        # values on a 2^-12 grid: exact in float64 with zero low mantissa bits, which the rrd's LZ4 compresses
+        # values rounded to float16 precision: float64 with zero low mantissa bytes, which the rrd's LZ4 compresses
         values = [*(ep.terms[1:, :, j] for j in range(4)), ep.stability[1:]]
-        for name, v in zip((*TERMS, "stability"), values, strict=True):
-            v = np.asarray(v, np.float16).astype(np.float64)
-            rec.send_columns(f"{root}/{name}", indexes=later,
-                             columns=rr.Scalars.columns(scalars=v.reshape(-1)).partition(sizes))
+        offsets = pa.array(np.arange(0, s * n + 1, n, dtype=np.int32))
+        columns = [_Column(rr.ComponentDescriptor(name, component_type="rerun.components.Scalar"),
+                           pa.ListArray.from_arrays(offsets, pa.array(np.asarray(v, np.float16).astype(np.float64)
+                                                                      .reshape(-1))))
+                   for name, v in zip(SERIES, values, strict=True)]
+        rec.send_columns(f"{root}/scalars", indexes=self._index(1, s), columns=columns)
 
     def close(self) -> None:
         self.rec.flush()
@@ -858,6 +898,91 @@ class RolloutRecorder:
         return out
 
 
+class TrainingRecorder:
+    """Env 0's episodes of a training stage (``chain.rollout_every``), for the same writers as an evaluation.
+
+    :class:`formation.learner_env.LearnerVecEnv` calls :meth:`before_step` and :meth:`after_step` around each
+    simulator step while a recorder is attached (none is by default: no cost). :meth:`arm` is called at every
+    sampled PPO iteration; an armed recorder starts following the next episode of env 0 that starts (at its
+    step 0, in that iteration's rollout or later) and keeps every step of it to its end, whatever iteration
+    that falls in. So only whole episodes are logged, at most one per sampled iteration (with K = 1 every
+    episode of env 0); an episode still running when the stage ends is not logged.
+
+    Args:
+        world: task constants.
+        offsets: formation offsets, m. Shape: (N, 3).
+        controllers: what flies each UAV (``external`` for the learner). Length N.
+        seed: seed of the stage's training episode stream (split ``train``).
+    """
+
+    def __init__(self, world: World, offsets: np.ndarray, controllers: list[str], seed: int):
+        self.world, self.controllers, self.seed = world, controllers, seed
+        self.offsets = np.asarray(offsets, np.float32)
+        self.episodes: list[Episode] = []
+        self.armed = False
+        self._current: dict | None = None
+
+    def arm(self) -> None:
+        """Follow the next episode of env 0 that starts."""
+        self.armed = True
+
+    def before_step(self, sim) -> None:
+        st = sim.state
+        if self._current is None and self.armed and int(st.step[0]) == 0:
+            self.armed = False
+            self._current = {"episode": int(st.episode[0]), "trees": st.trees[0, : sim.env_cfg.num_trees].cpu().numpy(),
+                             "targets": st.targets[0].cpu().numpy(), "leader_target": st.leader_target[0].cpu().numpy(),
+                             "pos": [st.pos[0].cpu().numpy()], "leader": [st.leader[0].cpu().numpy()],
+                             "vel": [np.zeros_like(st.pos[0].cpu().numpy())], "terms": [], "cause": []}
+        if self._current is not None:
+            self._before = (st.pos[0].clone(), st.leader[0].clone(), st.leader_target[0].clone())
+
+    def after_step(self, sim, result, actions: torch.Tensor) -> None:
+        """``actions``: the requested velocities of the step, (E, N, 3) m/s (clipped here as by the simulator)."""
+        cur = self._current
+        if cur is None:
+            return
+        from formation.evaluate import _rows
+        from formation.kernels import clip_action, leader_advance
+
+        prm = sim.params
+        executed, _ = clip_action(actions[0], prm.max_speed, prm.ball)
+        done = bool(result.done[0])
+        pos, leader, leader_target = self._before
+        if done:  # env 0 was reset in place: rebuild its end-of-step state as the simulator computes it
+            end_pos = pos + prm.dt * executed
+            end_leader, _ = leader_advance(leader, leader_target, prm.leader_speed, prm.dt)
+        else:
+            end_pos, end_leader = sim.state.pos[0], sim.state.leader[0]
+        cur["pos"].append(end_pos.cpu().numpy())
+        cur["leader"].append(end_leader.cpu().numpy())
+        cur["vel"].append(executed.cpu().numpy())
+        cur["terms"].append(result.terms[0].cpu().numpy())
+        cur["cause"].append(result.cause[0].cpu().numpy().astype(np.int64))
+        if not done:
+            return
+        mask = torch.zeros_like(result.done)
+        mask[0] = True
+        row = _rows(result, mask, self.seed, "train")[0]
+        n = len(self.offsets)
+        self.episodes.append(Episode(
+            episode=cur["episode"], seed=self.seed, split="train", trees=cur["trees"], targets=cur["targets"],
+            offsets=self.offsets, leader_target=cur["leader_target"], controllers=list(self.controllers),
+            position=np.stack(cur["pos"]), velocity=np.stack(cur["vel"]), leader=np.stack(cur["leader"]),
+            terms=np.concatenate([np.full((1, n, 4), np.nan, np.float32), np.stack(cur["terms"])]),
+            cause=np.concatenate([np.zeros((1, n), np.int64), np.stack(cur["cause"])]), row=row,
+            reached=result.reached[0].cpu().numpy()))
+        self._current = None
+
+    def write(self, out_dir: Path, metadata: dict[str, str] | None = None) -> dict[str, Path]:
+        """Both rollout files of the episodes recorded so far into ``out_dir`` (atomically: ``*.part``, renamed)."""
+        first = self.episodes[0].episode if self.episodes else 0
+        with RolloutWriter(out_dir, self.world, metadata, first_episode=first) as writer:
+            if self.episodes:
+                writer.write(self.episodes)
+        return dict(writer.final)
+
+
 # ---------------------------------------------------------------------------------------------- reading back
 class RolloutError(Exception):
     """A rollout file that cannot be read (missing, truncated, not ours)."""
@@ -901,6 +1026,7 @@ def read_mcap(path: Path, episodes: set[int] | None = None) -> tuple[World, list
     out = []
     for k, start in starts.items():
         rows = sorted(states.get(k, []), key=lambda m: m["step"])
+        offsets = np.array(start["offsets"], np.float32)
         end = ends.get(k, {})
 
         def arr(key, rows=rows):
@@ -911,9 +1037,10 @@ def read_mcap(path: Path, episodes: set[int] | None = None) -> tuple[World, list
         cause = np.array([[CAUSES.index(c) for c in m["cause"]] for m in rows], np.int64)
         out.append(Episode(
             episode=k, seed=start["seed"], split=start.get("split", "eval"), trees=np.array(start["trees"], np.float32),
-            targets=np.array(start["targets"], np.float32), offsets=np.array(start["offsets"], np.float32),
+            targets=np.array(start["targets"], np.float32), offsets=offsets,
             leader_target=np.array(start["leader_target"], np.float32), controllers=start["controllers"],
-            position=arr("position"), velocity=arr("velocity"), leader=arr("leader"), terms=terms, cause=cause,
+            position=arr("position"), velocity=arr("velocity"),
+            leader=arr("desired")[:, 0] - offsets[0], terms=terms, cause=cause,  # desired = leader + offsets
             row={key: end[key] for key in ("success", "collision", "timeout", "path_cost", "stability", "steps",
                                            "min_clearance") if key in end},
             reached=np.array(end["reached"], bool) if "reached" in end else None))

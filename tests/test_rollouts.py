@@ -18,6 +18,7 @@ from formation.rollouts import (
     MCAP_NAME,
     PART,
     RRD_NAME,
+    SERIES,
     TOPICS,
     _fixed_float,
     read_mcap,
@@ -77,6 +78,10 @@ def test_message_counts_equal_the_statistics(logged):
     assert by_topic["/uav/state"] == sum(r["steps"] + 1 for r in rows)
     assert by_topic["/scene"] == by_topic["/uav/state"] + 0  # one per step, the first also draws the forest
     assert {s.name for s in summary.schemas.values()} >= {"foxglove.SceneUpdate"}
+    # every chunk carries a message index per channel in it: indexed readers (Foxglove's) find messages through them
+    indexed = {c for ci in summary.chunk_indexes for c in ci.message_index_offsets}
+    assert summary.chunk_indexes and all(ci.message_index_offsets for ci in summary.chunk_indexes)
+    assert indexed == set(counted)
     assert set(meta["run"]) >= {"config", "git_commit", "packages", "command"}
     assert "episodes: 4" in meta["run"]["config"]
 
@@ -150,8 +155,16 @@ def test_rrd_holds_every_episode(logged):
     found = rrd_entities(out / RRD_NAME)
     for row in rows:
         root = f"/episodes/{row['episode']:04d}"
-        for leaf in ("uavs", "trees", "targets", "trail", "formation", "formation/slots", "R_obs", "stability"):
+        for leaf in ("uavs", "trees", "targets", "trail", "formation", "scalars"):
             assert f"{root}/{leaf}" in found, f"{root}/{leaf}"
+    from rerun.chunk import RrdReader
+
+    steps = {f"/episodes/{r['episode']:04d}/scalars": r["steps"] for r in rows}
+    for chunk in RrdReader(str(out / RRD_NAME)).stream():
+        if str(chunk.entity_path) in steps:  # the five series, N values per step 1 .. S each
+            batch = chunk.to_record_batch()
+            assert set(SERIES) <= set(batch.schema.names) and batch.num_rows == steps[str(chunk.entity_path)]
+            assert all(len(v) == 9 for v in batch.column("stability").to_pylist())
 
 
 def test_read_mcap_rebuilds_the_episodes(logged):
@@ -272,3 +285,42 @@ def test_invalid_action_is_logged_as_null_and_invalid_action(tmp_path):
     last = msgs["/uav/state"][-1]
     assert last["step"] == end["steps"] and last["cause"][2] == "invalid_action" and last["collided"][2]
     assert msgs["/episode/start"][0]["controllers"] == ["nan_test"] * 9
+
+
+def test_sampled_training_rollouts_only_when_enabled(tmp_path):
+    """``chain.rollout_every=1`` leaves both files in every stage dir, with whole env-0 episodes whose figures
+    match their per-step messages; the default (0) leaves none."""
+    from formation.chain import ChainTrainer
+    from formation.config import TrainConfig
+
+    def trainer(every: int, name: str) -> ChainTrainer:
+        cfg = TrainConfig()
+        cfg.env.num_uavs, cfg.env.max_steps = 2, 10  # episodes of at most 10 steps: several per 32-step stage
+        cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = 0, 512, 0
+        cfg.chain.rollout_every = every
+        cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+        cfg.final_eval = False
+        return ChainTrainer(cfg, tmp_path / name, progress=False)
+
+    on = trainer(1, "on")
+    on.run()
+    for stage in on.stages:
+        stage_dir = tmp_path / "on" / "stages" / stage.name
+        assert (stage_dir / MCAP_NAME).exists() and (stage_dir / RRD_NAME).exists()
+        assert not list(stage_dir.glob(f"*{PART}"))
+        _, episodes = read_mcap(stage_dir / MCAP_NAME)
+        assert len(episodes) >= 2 and all(ep.split == "train" for ep in episodes)
+        assert "external" in episodes[0].controllers
+        msgs = messages(stage_dir / MCAP_NAME)
+        ends = {e["episode"]: e for e in msgs["/episode/end"]}
+        for ep in episodes:
+            end = ends[ep.episode]
+            assert ep.steps == end["steps"] and len({ep.episode for ep in episodes}) == len(episodes)
+            path = float(np.linalg.norm(ep.velocity[1:], axis=-1).sum() * 0.1)
+            assert path == pytest.approx(end["path_cost"], rel=2e-3, abs=2e-3)
+            stability = float(ep.stability[1:].mean())
+            assert stability == pytest.approx(end["stability"], abs=2e-3)
+        assert f"/episodes/{episodes[0].episode:04d}/uavs" in rrd_entities(stage_dir / RRD_NAME)
+    off = trainer(0, "off")
+    off.run()
+    assert not list((tmp_path / "off").rglob("rollouts.*"))

@@ -21,3 +21,5 @@ imitation_steps: 0
 imitation_epochs: 10
 # PPO iterations at the start of an imitated stage in which only the critic learns, count (ours)
 critic_warmup: 0
+# log env 0's episodes to stages/<stage>/rollouts.mcap|.rrd every K PPO iterations, count (ours; 0 = off)
+rollout_every: 0
