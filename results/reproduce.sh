@@ -5,6 +5,8 @@
 #   bash results/reproduce.sh                  # every arm, seeds 0 1 2 (hours on a 2-core CPU)
 #   ARMS="chain_paper chain_best" SEEDS="0" bash results/reproduce.sh   # a subset
 #   SMOKE=1 bash results/reproduce.sh          # tiny sizes, into /tmp: checks the pipeline in a minute
+#   ARGS="sim.threads=1" ARMS=chain_paper bash results/reproduce.sh &   # two arms side by side on 2 cores
+#                                                                       (REPORT=0 on all but the last)
 #
 # Resumable: a finished job is skipped, a killed one continues (resume=true). Full run dirs (checkpoints,
 # TensorBoard events, MCAP/RRD recordings) stay under outputs/reproduce/; the small files are copied to
@@ -20,6 +22,8 @@ if [[ -n "${SMOKE:-}" ]]; then
          chain.stage_eval_episodes=0 eval.batch_size=6 env.max_steps=60 sim.compile=off)
 fi
 SEEDS=${SEEDS:-0 1 2}
+# shellcheck disable=SC2206
+EXTRA+=(${ARGS:-})           # more overrides for every job (threads, device); they are not part of the arm
 EVAL_SEED=${EVAL_SEED:-2}     # seed 0 of the eval split tuned the probes; seed 1 compared presets; 2 is fresh
 EPISODES=${EPISODES:-1000}
 RUNS=${RUNS:-outputs/reproduce}
@@ -72,5 +76,6 @@ for arm in $ARMS; do
   done
 done
 
+[[ "${REPORT:-1}" == 0 ]] && exit 0    # REPORT=0: leave the report to the last of several side-by-side calls
 echo "== report"
 $PY -m analysis.report "$OUT" --out "$OUT/report" --reference paper --no-stills
