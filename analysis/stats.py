@@ -226,3 +226,24 @@ def first_to_lose_formation(steps: pd.DataFrame, threshold: float = 0.5) -> pd.D
     over = over.sort_values(["group", "job", "episode", "step", "error"], ascending=[True, True, True, True, False])
     return over.groupby(["group", "job", "episode"], as_index=False).first()[
         ["group", "job", "episode", "uav", "step", "error"]]
+
+
+def steps_to_threshold(train: pd.DataFrame, threshold: float, window: int = 10,
+                       by: tuple[str, ...] = ("arm", "seed", "stage")) -> pd.DataFrame:
+    """Learner steps until the training success rate first reaches ``threshold``: per (``by``) group of
+    ``train.jsonl`` rows, the running mean of ``success_rate`` over the last ``window`` iterations (iterations
+    without a finished episode count as 0), and the ``learner_steps`` of the first iteration where it is at least
+    ``threshold``; NaN where it never is. One row per group with ``steps`` and ``final`` (the mean of the last
+    ``window`` iterations)."""
+    if not 0 < threshold <= 1 or window < 1:
+        raise ValueError(f"threshold must be in (0, 1] and window at least 1, got {threshold}, {window}")
+    rows = []
+    keys = [k for k in by if k in train.columns]
+    for key, g in train.sort_values("learner_steps").groupby(keys, sort=True):
+        success = g["success_rate"].astype(float).fillna(0.0).to_numpy()
+        running = np.convolve(success, np.ones(window) / window)[: len(success)]
+        hit = np.flatnonzero(running >= threshold)
+        rows.append({**dict(zip(keys, key if isinstance(key, tuple) else (key,), strict=True)),
+                     "steps": float(g["learner_steps"].to_numpy()[hit[0]]) if len(hit) else math.nan,
+                     "final": float(success[-window:].mean())})
+    return pd.DataFrame(rows)

@@ -21,9 +21,12 @@ declare -A PROBE=(
   [imitation_std_01]="experiment=ours_imitation ppo.init_std=0.1"
   [ours_imitation]="experiment=ours_imitation"
   [imitation_entropy]="experiment=ours_imitation ppo.entropy_coef=0.005"
+  [imitation_no_heuristic]="experiment=ours_imitation heuristic=off"
+  [ours_no_heuristic]="experiment=ours heuristic=off"
 )
 PROBES=${PROBES:-ours entropy_005 entropy_01 arrival_100 entropy_arrival collision_300 obstacle_02_collision_300
-                  epochs_10 imitation_alone imitation_std_01 ours_imitation imitation_entropy}
+                  epochs_10 imitation_alone imitation_std_01 ours_imitation imitation_entropy imitation_no_heuristic
+                  ours_no_heuristic}
 for name in $PROBES; do
   for seed in $SEEDS; do
     dir="$OUT/$name/seed$seed"

@@ -257,6 +257,22 @@ def test_first_to_lose_formation_picks_the_earliest_uav():
     assert first[["uav", "step"]].values.tolist() == [[1, 1]]
 
 
+def test_steps_to_threshold_uses_the_running_mean_and_says_never():
+    import pandas as pd
+
+    fast = {"arm": "a", "seed": 0, "stage": 0, "learner_steps": [100, 200, 300, 400],
+            "success_rate": [None, 0.6, 1.0, 1.0]}
+    slow = {"arm": "b", "seed": 0, "stage": 0, "learner_steps": [100, 200, 300, 400],
+            "success_rate": [0.0, 0.2, 0.2, 0.3]}
+    train = pd.concat([pd.DataFrame(fast), pd.DataFrame(slow)])
+    out = stats.steps_to_threshold(train, 0.5, window=2).set_index("arm")
+    # running means of a: 0 (None counts as 0), 0.3, 0.8, 1.0 -> first at 300; b never reaches 0.5
+    assert out.loc["a", "steps"] == 300 and math.isnan(out.loc["b", "steps"])
+    assert out.loc["a", "final"] == 1.0 and out.loc["b", "final"] == pytest.approx(0.25)
+    with pytest.raises(ValueError):
+        stats.steps_to_threshold(train, 1.5)
+
+
 def test_newcombe_intervals():
     # independent pairs (phi = 0) give the independent interval
     diff, lo, hi = stats.newcombe_paired(25, 25, 25, 25)
