@@ -78,4 +78,4 @@ done
 
 [[ "${REPORT:-1}" == 0 ]] && exit 0    # REPORT=0: leave the report to the last of several side-by-side calls
 echo "== report"
-$PY -m analysis.report "$OUT" --out "$OUT/report" --reference paper --no-stills
+$PY -m analysis.report "$OUT" --out "$OUT/report" --no-stills
