@@ -247,3 +247,14 @@ def steps_to_threshold(train: pd.DataFrame, threshold: float, window: int = 10,
                      "steps": float(g["learner_steps"].to_numpy()[hit[0]]) if len(hit) else math.nan,
                      "final": float(success[-window:].mean())})
     return pd.DataFrame(rows)
+
+
+def first_to_collide(steps: pd.DataFrame) -> pd.DataFrame:
+    """Which UAV slot collides first: per episode of a rollouts table (``load_rollouts(...).steps``), the UAVs
+    flagged ``collided`` at the first step where any is (several where they collide at the same step). One row
+    per (episode, uav) with ``step``; episodes without a collision are left out."""
+    hit = steps[steps["collided"].astype(bool)]
+    if hit.empty:
+        return pd.DataFrame(columns=["episode", "uav", "step"])
+    first = hit.groupby("episode")["step"].transform("min")
+    return hit[hit["step"] == first][["episode", "uav", "step"]].reset_index(drop=True)

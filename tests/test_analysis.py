@@ -273,6 +273,15 @@ def test_steps_to_threshold_uses_the_running_mean_and_says_never():
         stats.steps_to_threshold(train, 1.5)
 
 
+def test_first_to_collide_names_the_uavs_of_the_first_collision_step():
+    import pandas as pd
+
+    steps = pd.DataFrame({"episode": [0] * 6 + [1] * 2, "step": [0, 0, 1, 1, 2, 2, 0, 1], "uav": [0, 1] * 4,
+                          "collided": [False, False, False, True, True, True, False, False]})
+    first = stats.first_to_collide(steps)
+    assert first.values.tolist() == [[0, 1, 1]]  # UAV 1 at step 1; episode 1 has no collision
+
+
 def test_newcombe_intervals():
     # independent pairs (phi = 0) give the independent interval
     diff, lo, hi = stats.newcombe_paired(25, 25, 25, 25)
