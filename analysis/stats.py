@@ -258,3 +258,23 @@ def first_to_collide(steps: pd.DataFrame) -> pd.DataFrame:
         return pd.DataFrame(columns=["episode", "uav", "step"])
     first = hit.groupby("episode")["step"].transform("min")
     return hit[hit["step"] == first][["episode", "uav", "step"]].reset_index(drop=True)
+
+
+def on_common_successes(a: pd.DataFrame, b: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """Path cost, stability and steps of two controllers on the episodes both succeeded in (paired by split,
+    evaluation seed and episode), so that neither side's mean is taken over easier episodes than the other's.
+    ``a`` and ``b`` are ``episodes.jsonl`` tables; one row per metric with both means, the paired difference
+    a - b and its t interval, and the number of common successes."""
+    if any(a.duplicated(subset=PAIR_KEY)) or any(b.duplicated(subset=PAIR_KEY)):
+        raise ValueError("each side must hold one evaluation (an episode appears twice)")
+    both = a[[*PAIR_KEY, "success", *MEANS]].merge(b[[*PAIR_KEY, "success", *MEANS]], on=PAIR_KEY,
+                                                     suffixes=("_a", "_b"))
+    if not len(both) == len(a) == len(b):
+        raise ValueError("the two evaluations did not fly the same episodes")
+    both = both[both["success_a"].astype(bool) & both["success_b"].astype(bool)]
+    rows = []
+    for metric in MEANS:
+        diff, (lo, hi) = mean_ci((both[f"{metric}_a"] - both[f"{metric}_b"]).astype(float).to_numpy(), confidence)
+        rows.append({"metric": metric, "a": float(both[f"{metric}_a"].mean()), "b": float(both[f"{metric}_b"].mean()),
+                     "difference": diff, "lo": lo, "hi": hi, "episodes": len(both)})
+    return pd.DataFrame(rows)

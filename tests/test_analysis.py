@@ -282,6 +282,22 @@ def test_first_to_collide_names_the_uavs_of_the_first_collision_step():
     assert first.values.tolist() == [[0, 1, 1]]  # UAV 1 at step 1; episode 1 has no collision
 
 
+def test_on_common_successes_compares_only_the_episodes_both_succeeded_in():
+    import pandas as pd
+
+    base = {"split": "eval", "eval_seed": 1, "episode": [0, 1, 2, 3]}
+    a = pd.DataFrame({**base, "success": [True, True, True, False], "path_cost": [10.0, 12.0, 99.0, 1.0],
+                      "stability": [0.8, 0.9, 0.1, 0.0], "steps": [100, 110, 400, 5]})
+    b = pd.DataFrame({**base, "success": [True, True, False, True], "path_cost": [11.0, 12.0, 1.0, 50.0],
+                      "stability": [0.7, 0.7, 0.0, 0.5], "steps": [150, 150, 5, 300]})
+    out = stats.on_common_successes(a, b).set_index("metric")
+    assert (out["episodes"] == 2).all()  # episodes 0 and 1
+    assert out.loc["path_cost", "difference"] == pytest.approx(-0.5)
+    assert out.loc["steps", "a"] == 105 and out.loc["steps", "b"] == 150
+    with pytest.raises(ValueError):
+        stats.on_common_successes(a, b.iloc[:3])
+
+
 def test_newcombe_intervals():
     # independent pairs (phi = 0) give the independent interval
     diff, lo, hi = stats.newcombe_paired(25, 25, 25, 25)
