@@ -1,0 +1,55 @@
+"""Where the soak's memory growth comes from: 25 short evaluations (100 APF episodes of at most 150 steps each)
+with no rollout files, the MCAP only, or the .rrd only; prints the current RSS after the 5th and the 25th and
+the growth per evaluation.
+
+    python benchmarks/soak_writers.py none|mcap|rrd|both
+"""
+
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+torch.set_num_threads(1)
+from formation.apf import APF  # noqa: E402
+from formation.config import Config  # noqa: E402
+from formation.controllers import Pilots  # noqa: E402
+from formation.evaluate import run_episodes  # noqa: E402
+from formation.rollouts import RolloutRecorder, RolloutWriter, World, run_metadata  # noqa: E402
+
+
+def cur() -> float:
+    """Current resident set size, MiB."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+mode = sys.argv[1] if len(sys.argv) > 1 else "both"
+if mode not in ("none", "mcap", "rrd", "both"):
+    sys.exit("error: mode must be none, mcap, rrd or both")
+cfg = Config()
+cfg.env.max_steps, cfg.eval.batch_size, cfg.eval.progress, cfg.eval.episodes = 150, 100, False, 100
+
+
+def apf(sim):
+    return Pilots(sim.num_uavs, APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device))
+
+
+rss = []
+for k in range(25):
+    cfg.eval.seed = k
+    if mode == "none":
+        run_episodes(cfg, apf)
+    else:
+        out = tempfile.mkdtemp()
+        with RolloutWriter(Path(out), World.from_env(cfg.env), run_metadata("", "soak"),
+                           mcap=mode in ("mcap", "both"), rrd=mode in ("rrd", "both")) as w:
+            run_episodes(cfg, apf, RolloutRecorder(w, cfg.eval.seed, cfg.eval.split))
+        shutil.rmtree(out)
+    rss.append(cur())
+print(f"{mode}: current RSS after evaluation 5 / 25: {rss[4]:.0f} / {rss[-1]:.0f} MiB, "
+      f"growth per evaluation {(rss[-1] - rss[4]) / 20:.2f} MiB")
