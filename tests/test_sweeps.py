@@ -60,7 +60,9 @@ def test_joblib_runs_the_jobs_of_a_sweep_in_parallel(tmp_path):
                     reason="the ray extra is not installed (pip install -e '.[ray]')")
 def test_ray_runs_the_jobs_of_a_sweep_on_a_local_ray_cluster(tmp_path):
     out = tmp_path / "ray"
-    sweep(out, "hydra/launcher=ray_local", "seed=0,1")
+    # Ray's start-up and its worker processes take minutes on a loaded 2-core machine (300 s timed out beside
+    # two training jobs); the generous limit only guards against a hang
+    sweep(out, "hydra/launcher=ray_local", "seed=0,1", timeout=900)
     check_jobs(out, [0, 1])
     assert "ray" in launcher_target(out).lower()
 
