@@ -116,13 +116,16 @@ def welch(a, b, confidence: float = 0.95) -> tuple[float, float, float]:
     return diff, diff - half, diff + half
 
 
-def pair_episodes(a: pd.DataFrame, b: pd.DataFrame) -> pd.DataFrame | None:
+def pair_episodes(a: pd.DataFrame, b: pd.DataFrame, columns: tuple[str, ...] = ("success",)) -> pd.DataFrame | None:
     """The episodes of two groups matched one to one (same split, evaluation seed, episode; and training seed
-    where both groups have several evaluations), or None when they did not fly the same episodes."""
+    where both groups have several evaluations), ``columns`` of each side suffixed ``_a`` / ``_b``, or None when
+    they did not fly the same episodes."""
     for key in (PAIR_KEY, ["seed", *PAIR_KEY]):
+        if not set(key) <= set(a.columns) & set(b.columns):
+            continue
         if a.duplicated(subset=key).any() or b.duplicated(subset=key).any():
             continue
-        merged = a[[*key, "success"]].merge(b[[*key, "success"]], on=key, suffixes=("_a", "_b"))
+        merged = a[[*key, *columns]].merge(b[[*key, *columns]], on=key, suffixes=("_a", "_b"))
         if len(merged) == len(a) == len(b):
             return merged
     return None
@@ -265,11 +268,8 @@ def on_common_successes(a: pd.DataFrame, b: pd.DataFrame, confidence: float = 0.
     evaluation seed and episode), so that neither side's mean is taken over easier episodes than the other's.
     ``a`` and ``b`` are ``episodes.jsonl`` tables; one row per metric with both means, the paired difference
     a - b and its t interval, and the number of common successes."""
-    if any(a.duplicated(subset=PAIR_KEY)) or any(b.duplicated(subset=PAIR_KEY)):
-        raise ValueError("each side must hold one evaluation (an episode appears twice)")
-    both = a[[*PAIR_KEY, "success", *MEANS]].merge(b[[*PAIR_KEY, "success", *MEANS]], on=PAIR_KEY,
-                                                     suffixes=("_a", "_b"))
-    if not len(both) == len(a) == len(b):
+    both = pair_episodes(a, b, ("success", *MEANS))
+    if both is None:
         raise ValueError("the two evaluations did not fly the same episodes")
     both = both[both["success_a"].astype(bool) & both["success_b"].astype(bool)]
     rows = []
