@@ -5,7 +5,6 @@ the growth per evaluation.
     python benchmarks/soak_writers.py none|mcap|rrd|both
 """
 
-import os
 import shutil
 import sys
 import tempfile
@@ -15,18 +14,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)
+from soak import current_rss_mib  # noqa: E402  (benchmarks/soak.py, beside this script)
+
 from formation.apf import APF  # noqa: E402
 from formation.config import Config  # noqa: E402
 from formation.controllers import Pilots  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
 from formation.rollouts import RolloutRecorder, RolloutWriter, World, run_metadata  # noqa: E402
-
-
-def cur() -> float:
-    """Current resident set size, MiB."""
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-
 
 mode = sys.argv[1] if len(sys.argv) > 1 else "both"
 if mode not in ("none", "mcap", "rrd", "both"):
@@ -50,6 +44,6 @@ for k in range(25):
                            mcap=mode in ("mcap", "both"), rrd=mode in ("rrd", "both")) as w:
             run_episodes(cfg, apf, RolloutRecorder(w, cfg.eval.seed, cfg.eval.split))
         shutil.rmtree(out)
-    rss.append(cur())
+    rss.append(current_rss_mib())
 print(f"{mode}: current RSS after evaluation 5 / 25: {rss[4]:.0f} / {rss[-1]:.0f} MiB, "
       f"growth per evaluation {(rss[-1] - rss[4]) / 20:.2f} MiB")
