@@ -240,6 +240,8 @@ class ChainTrainer:
                 recorder.arm()  # iteration ``done`` (0-based) is a sampled one
             if done == warmup_until:
                 self._end_critic_warmup(runner)
+            if selection is not None and (done % cfg.chain.select_every == 0 or done == self.iterations):
+                selection.score(runner, done)
             venv.progress = done / self.iterations
             row = self._train_row(stage, done, runner, venv, info, started)
             with open(self.run_dir / "train.jsonl", "a") as f:
@@ -270,11 +272,19 @@ class ChainTrainer:
         remaining = self.iterations - done_before
         if recorder is not None and done_before % cfg.chain.rollout_every == 0:
             recorder.arm()
+        selection = None
+        if cfg.chain.select_every > 0 and self.stage_eval is not None:
+            selection = _Selection(stage_dir, learners, self.policies(), self.stage_eval, stage.index,
+                                   cfg.ppo.activation)
+            if done_before == 0:
+                selection.score(runner, 0)  # the stage's start: the imitated actor or the previous round's policy
         if remaining > 0:
             runner.current_learning_iteration = done_before
             with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl announces where it stores the git diff
                 runner.learn(remaining)
         bar.close()
+        if selection is not None:
+            selection.restore_best(runner)
         if recorder is not None:
             recorder.write(stage_dir, self._rollout_metadata())
         runner.save(str(stage_dir / "final.pt"))
@@ -457,6 +467,45 @@ class ChainTrainer:
             "collect_s": info["collect_time"], "learn_s": info["learn_time"], "wall_s": elapsed,
             "action_std": float(info["action_std"].detach().mean()),
         }
+
+
+class _Selection:
+    """``chain.select_every``: scores a stage's learner on the quick evaluation and restores the best actor.
+
+    Each score flies the learner's mean action (in the slots of ``learners``) with the other UAVs' current
+    policies (or the APF) on the quick evaluation's training-split episodes; the first of equal scores wins.
+    The best actor's weights and every score are kept in the stage dir (``best_actor.pt``, ``selection.json``),
+    so a resumed stage still knows them.
+    """
+
+    def __init__(self, stage_dir: Path, learners: list[int], others: dict[int, dict],
+                 evaluate: Callable[[dict[int, dict], int], dict], stage: int, activation: str):
+        self.dir, self.learners, self.evaluate, self.stage, self.activation = stage_dir, learners, evaluate, stage, \
+            activation
+        self.others = {u: p for u, p in others.items() if u not in learners}
+        path = stage_dir / "selection.json"
+        self.record = json.loads(path.read_text()) if path.exists() else {"scores": [], "best": None}
+
+    def score(self, runner: StageRunner, iteration: int) -> None:
+        if any(row["iteration"] == iteration for row in self.record["scores"]):
+            return
+        policy = policy_from_actor(runner.alg.get_policy(), self.activation)
+        metrics = self.evaluate(self.others | {u: policy for u in self.learners}, self.stage)
+        success = metrics["success_rate"]
+        self.record["scores"].append({"iteration": iteration, "success_rate": success})
+        best = self.record["best"]
+        if best is None or success > best["success_rate"]:
+            torch.save(runner.alg.actor.state_dict(), self.dir / "best_actor.pt")
+            self.record["best"] = {"iteration": iteration, "success_rate": success}
+        write_json(self.dir / "selection.json", self.record)
+
+    def restore_best(self, runner: StageRunner) -> None:
+        """Load the best-scoring actor into ``runner`` (its critic and optimizer stay those of the last iteration)."""
+        best = self.record["best"]
+        last = max(row["iteration"] for row in self.record["scores"])
+        if best is not None and best["iteration"] != last:
+            state = torch.load(self.dir / "best_actor.pt", map_location=runner.device, weights_only=True)
+            runner.alg.actor.load_state_dict(state)
 
 
 class _UAVView(VecEnv):

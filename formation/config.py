@@ -271,6 +271,10 @@ class ChainConfig:
     """PPO iterations at the start of an imitated stage in which only the critic learns (ours)."""
     rollout_every: int = 0
     """Log env 0's episodes to stages/<stage>/rollouts.mcap|.rrd every K PPO iterations; 0 = off (ours)."""
+    select_every: int = 0
+    """Every K PPO iterations of a stage, and at its start, score the learner's policy on the quick evaluation
+    (``stage_eval_episodes`` training-split episodes); the stage keeps the best-scoring one, not the last
+    (ours; 0 = off, the paper's: the last)."""
 
 
 @dataclass
@@ -471,9 +475,14 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
             raise ConfigError(f"{prefix}.order", f"names UAV {twice} twice")
         if not chain.order:
             raise ConfigError(f"{prefix}.order", "must name at least one UAV")
-    for key in ("imitation_steps", "imitation_epochs", "critic_warmup", "rollout_every"):
+    for key in ("imitation_steps", "imitation_epochs", "critic_warmup", "rollout_every", "select_every"):
         if getattr(chain, key) < 0:
             raise ConfigError(f"{prefix}.{key}", f"must be zero or positive, got {getattr(chain, key)}")
+    if chain.select_every > 0 and chain.stage_eval_episodes == 0:
+        raise ConfigError(f"{prefix}.select_every", "scores policies on the quick evaluation: needs "
+                          f"{prefix}.stage_eval_episodes > 0")
+    if chain.select_every > 0 and chain.mode == "simultaneous_independent":
+        raise ConfigError(f"{prefix}.select_every", "is not available in mode simultaneous_independent")
 
 
 def validate(cfg: Config) -> None:

@@ -38,11 +38,12 @@ declare -A ARM=(
   [chain_ours]="experiment=ours"
   [chain_best]="experiment=ours_imitation"
   [best_no_heuristic]="experiment=ours_imitation heuristic=off"
+  [chain_select]="experiment=ours_imitation chain.select_every=40"
   [ours_shared]="experiment=ours chain.mode=simultaneous_shared"
   [ours_independent]="experiment=ours chain.mode=simultaneous_independent"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
-       simultaneous_independent ours_independent"
+       simultaneous_independent ours_independent chain_select"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"

@@ -233,3 +233,41 @@ def test_imitation_fits_the_apf_and_critic_warmup_freezes_only_the_actor():
     assert runner.alg.learning_rate == lr and all(g["lr"] == lr for g in runner.alg.optimizer.param_groups)
     runner.learn(1)
     assert not all(torch.equal(a, b) for a, b in zip(actor_w, actor.parameters(), strict=True))
+
+
+def test_selection_keeps_the_best_scoring_actor_of_a_stage_and_refines_from_it(tmp_path):
+    """``chain.select_every``: scores at the stage start, every K iterations and at its end; the stage keeps the
+    policy of the best score (the first of equal ones), and the UAV's next stage starts from it."""
+    from formation.chain import ChainTrainer
+    from formation.config import ChainConfig
+
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=40), ppo=PPOConfig(num_envs=32, num_steps_per_env=8),
+                      chain=ChainConfig(order=[1, 0], rounds=1, steps_per_stage=1024, stage_eval_episodes=4,
+                                        select_every=2))
+    calls: list[tuple[int, dict]] = []
+    scripted = {0: [0.1, 0.8, 0.3, 0.5], 2: [0.6, 0.2, 0.6, 0.0]}  # per stage: iterations 0, 2, 4, then stage end
+
+    def stage_eval(policies: dict[int, dict], stage: int) -> dict:
+        calls.append((stage, policies))
+        scores = scripted.get(stage, [0.0] * 4)
+        return {"success_rate": scores[sum(s == stage for s, _ in calls) - 1], "episodes": 4}
+
+    ChainTrainer(cfg, tmp_path, progress=False, stage_eval=stage_eval).run()
+    first = [p for s, p in calls if s == 0]
+    assert len(first) == 4 and all(set(p) == {1} for p in first[:3])  # the learner alone (no other policy yet)
+    record = json.loads((tmp_path / "stages" / "stage00_r0_uav1" / "selection.json").read_text())
+    assert [r["iteration"] for r in record["scores"]] == [0, 2, 4] and record["best"]["iteration"] == 2
+
+    def same(a: dict, b: dict) -> bool:
+        return all(torch.equal(x, y) for x, y in zip(a["weights"] + a["biases"], b["weights"] + b["biases"],
+                                                     strict=True))
+
+    best = first[1][1]
+    assert not same(best, first[0][1]) and not same(best, first[2][1])  # PPO moved the actor between scores
+    assert same(first[3][1], best)  # the quick evaluation after the stage flew the kept policy
+    refine = [p for s, p in calls if s == 2]
+    assert same(refine[0][1], best)  # round 1 of UAV 1 starts from the kept weights
+    assert set(refine[0]) == {0, 1}  # with UAV 0's policy as teammate
+    record = json.loads((tmp_path / "stages" / "stage02_r1_uav1" / "selection.json").read_text())
+    assert record["best"]["iteration"] == 0  # ties: the first (its start) stays
+    assert same(load_policy(tmp_path / "policies" / "uav1.pt"), refine[0][1])

@@ -23,3 +23,6 @@ imitation_epochs: 10
 critic_warmup: 0
 # log env 0's episodes to stages/<stage>/rollouts.mcap|.rrd every K PPO iterations, count (ours; 0 = off)
 rollout_every: 0
+# score the learner on the quick evaluation every K PPO iterations and at the stage start; keep the best, count
+# (ours; 0 = off: the stage keeps its last policy, as the paper)
+select_every: 0
