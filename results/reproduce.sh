@@ -38,7 +38,7 @@ declare -A ARM=(
   [chain_ours]="experiment=ours"
   [chain_best]="experiment=ours_imitation"
   [best_no_heuristic]="experiment=ours_imitation heuristic=off"
-  [chain_select]="experiment=ours_imitation chain.select_every=40"
+  [chain_select]="experiment=ours_imitation chain.select_every=50"
   [ours_shared]="experiment=ours chain.mode=simultaneous_shared"
   [ours_independent]="experiment=ours chain.mode=simultaneous_independent"
 )
