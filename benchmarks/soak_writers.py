@@ -16,21 +16,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 torch.set_num_threads(1)
 from soak import current_rss_mib  # noqa: E402  (benchmarks/soak.py, beside this script)
 
-from formation.apf import APF  # noqa: E402
 from formation.config import Config  # noqa: E402
-from formation.controllers import Pilots  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
 from formation.rollouts import RolloutRecorder, RolloutWriter, World, run_metadata  # noqa: E402
+from runners.evaluate import pilots_for  # noqa: E402
 
 mode = sys.argv[1] if len(sys.argv) > 1 else "both"
 if mode not in ("none", "mcap", "rrd", "both"):
     sys.exit("error: mode must be none, mcap, rrd or both")
 cfg = Config()
 cfg.env.max_steps, cfg.eval.batch_size, cfg.eval.progress, cfg.eval.episodes = 150, 100, False, 100
-
-
-def apf(sim):
-    return Pilots(sim.num_uavs, APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device))
+apf = pilots_for(cfg, "apf")
 
 
 rss = []
