@@ -1,11 +1,13 @@
 """Learner samples/s of one chain stage: APF teammates vs 8 frozen policies, split into its parts.
 
     python benchmarks/train_throughput.py [--envs 256 1024 4096] [--iterations 6] [--threads 2] [--compile auto]
+                                          [--mixed-precision off on]
 
 For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env,
 5 epochs, 4 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into
 simulation, teammate inference (APF or the batched frozen policies), the learner's own inference and
-bookkeeping, and the PPO update. Prints a markdown table.
+bookkeeping, and the PPO update. ``--mixed-precision off on`` measures both settings of ``ppo.mixed_precision``
+(bfloat16 autocast in the PPO update). Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -29,9 +31,11 @@ from formation.learner_env import LearnerVecEnv  # noqa: E402
 from formation.policies import FrozenPolicies, policy_from_actor  # noqa: E402
 
 
-def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str) -> dict:
+def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False
+            ) -> dict:
     cfg = TrainConfig()
     cfg.ppo.num_envs = num_envs
+    cfg.ppo.mixed_precision = mixed_precision
     device = torch.device("cpu")
     n = cfg.env.num_uavs
     learner = 4
@@ -73,19 +77,23 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--compile", default="auto", choices=["auto", "on", "off"])
+    parser.add_argument("--mixed-precision", nargs="+", default=["off"], choices=["off", "on"],
+                        help="ppo.mixed_precision settings to measure")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# train throughput: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"{args.threads} threads, compile={args.compile}, 1 learner + 8 teammates, 24 steps/env, 5x4 updates")
-    print("| num_envs | teammates | learner samples/s | sim % | teammates % | learner act % | PPO update % |")
-    print("|---|---|---|---|---|---|---|")
+    print("| num_envs | teammates | mixed precision | learner samples/s | sim % | teammates % | learner act % "
+          "| PPO update % | PPO update, s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for num_envs in args.envs:
         for teammates in ("apf", "policies"):
-            m = measure(num_envs, teammates, args.iterations, args.compile)
-            share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
-            print(f"| {num_envs} | {'APF' if teammates == 'apf' else '8 frozen policies'} | "
-                  f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
-                  f"{share['learner_other']:.0f} | {share['learn']:.0f} |", flush=True)
+            for mixed in args.mixed_precision:
+                m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on")
+                share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
+                print(f"| {num_envs} | {'APF' if teammates == 'apf' else '8 frozen policies'} | {mixed} | "
+                      f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
+                      f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -238,6 +238,9 @@ class PPOConfig:
     """Initial Gaussian std, m/s (rsl-rl's default; ours to change)."""
     obs_normalization: bool = False
     """Empirical observation normalisation (ours)."""
+    mixed_precision: bool = False
+    """bfloat16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``; ours): faster where the CPU has
+    AMX/AVX-512 bf16, rollouts and evaluation stay float32."""
     num_envs: int = 1024
     """Parallel envs of the learner (ours)."""
     num_steps_per_env: int = 24

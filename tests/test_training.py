@@ -16,7 +16,7 @@ from rsl_rl.models import MLPModel
 from tensordict import TensorDict
 
 from formation.apf import APF
-from formation.chain import plan_stages, train_cfg_dict
+from formation.chain import StageRunner, gather_once_mini_batches, plan_stages, train_cfg_dict
 from formation.config import APFConfig, EnvConfig, HeuristicConfig, PPOConfig, RewardConfig, TrainConfig
 from formation.controllers import Pilots
 from formation.learner_env import LearnerVecEnv
@@ -93,6 +93,36 @@ def test_shared_learners_flatten_env_major():
     assert venv.num_envs == 12
     sim: ForestSim = venv.sim
     torch.testing.assert_close(venv.get_observations()["policy"].view(4, 3, -1), sim.obs)
+
+
+def test_gathered_once_mini_batches_equal_rsl_rls_own_and_the_runner_uses_them():
+    env = EnvConfig(num_uavs=3, max_steps=20)
+    pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
+    ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=3, num_learning_epochs=2)
+    runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+    with torch.inference_mode():
+        obs = venv.get_observations()
+        for _ in range(ppo.num_steps_per_env):
+            obs, rewards, dones, extras = venv.step(runner.alg.act(obs))
+            runner.alg.process_env_step(obs, rewards, dones, extras)
+        runner.alg.compute_returns(obs)
+    storage = runner.alg.storage
+    assert storage.mini_batch_generator.__func__ is gather_once_mini_batches
+    torch.manual_seed(3)
+    ours = list(storage.mini_batch_generator(3, 2))
+    torch.manual_seed(3)
+    theirs = list(type(storage).mini_batch_generator(storage, 3, 2))
+    assert len(ours) == len(theirs) == 6
+    for a, b in zip(ours, theirs, strict=True):
+        assert a is not b and a.observations.batch_size == b.observations.batch_size
+        torch.testing.assert_close(a.observations["policy"], b.observations["policy"], rtol=0, atol=0)
+        for name in ("actions", "values", "advantages", "returns", "old_actions_log_prob"):
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0, atol=0)
+        for p, q in zip(a.old_distribution_params, b.old_distribution_params, strict=True):
+            torch.testing.assert_close(p, q, rtol=0, atol=0)
+    assert not torch.equal(ours[0].actions, ours[1].actions)  # different mini-batches within an epoch
+    runner.alg.update()  # and rsl-rl's update runs on them
 
 
 def test_heuristic_is_added_to_the_learner_action_before_clipping():

@@ -33,6 +33,8 @@ activation: relu
 init_std: 0.3
 # empirical observation normalisation, bool (ours: on)
 obs_normalization: true
+# bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
+mixed_precision: false
 # parallel envs of the learner, count (ours: 256, so a 1 M stage gets 163 updates instead of 41)
 num_envs: 256
 # rollout steps per env and iteration, count (ours)

@@ -33,6 +33,8 @@ activation: relu
 init_std: 1.0
 # empirical observation normalisation, bool (ours)
 obs_normalization: false
+# bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
+mixed_precision: false
 # parallel envs of the learner, count (ours)
 num_envs: 1024
 # rollout steps per env and iteration, count (ours)
