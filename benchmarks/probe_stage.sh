@@ -24,10 +24,11 @@ declare -A PROBE=(
   [imitation_no_heuristic]="experiment=ours_imitation heuristic=off"
   [ours_no_heuristic]="experiment=ours heuristic=off"
   [imitation_bf16]="experiment=ours_imitation ppo.mixed_precision=true"
+  [ours_gru]="experiment=ours ppo.rnn_hidden_dim=64"
 )
 PROBES=${PROBES:-ours entropy_005 entropy_01 arrival_100 entropy_arrival collision_300 obstacle_02_collision_300
                   epochs_10 imitation_alone imitation_std_01 ours_imitation imitation_entropy imitation_no_heuristic
-                  ours_no_heuristic imitation_bf16}
+                  ours_no_heuristic imitation_bf16 ours_gru}
 for name in $PROBES; do
   for seed in $SEEDS; do
     dir="$OUT/$name/seed$seed"

@@ -3,7 +3,9 @@
     python examples/fly_onnx.py RUN_DIR [--episodes 10] [--seed 0]
 
 Reads ``RUN_DIR/export/uav<i>.onnx`` (input ``obs``: (B, 33) float32; output ``actions``: (B, 3) m/s, the
-policy's mean action) and the run's world settings (the ``env`` section of ``RUN_DIR/config.yaml``), flies
+policy's mean action; a recurrent policy, ``ppo.rnn_hidden_dim > 0``, also takes ``h_in`` (1, 1, H) and
+returns ``h_out``, zeros at each episode's start) and the run's world settings (the ``env`` section of
+``RUN_DIR/config.yaml``), flies
 ``episodes`` episodes of the evaluation split in the PettingZoo env (:mod:`formation.pettingzoo`), every UAV
 by its own ONNX policy, and prints each episode's outcome and the success rate. The episodes are those of
 ``runners/evaluate.py controller=ppo run=RUN_DIR eval.seed=SEED``, so the two agree episode for episode.
@@ -32,13 +34,20 @@ def fly(run_dir: str | Path, episodes: int = 10, seed: int = 0) -> list[dict]:
     zoo = parallel_env(env=env_options, split="eval")
     pilots = {agent: ort.InferenceSession(str(run_dir / "export" / f"uav{i}.onnx"))
               for i, agent in enumerate(zoo.possible_agents)}
+    memory = {a: next((i.shape for i in p.get_inputs() if i.name == "h_in"), None) for a, p in pilots.items()}
     rows = []
     for k in range(episodes):
         obs, _ = zoo.reset(seed=seed, options={"episode": k})
+        hidden = {a: np.zeros(shape, np.float32) for a, shape in memory.items() if shape is not None}
         steps = 0
         while zoo.agents:
-            actions = {a: pilots[a].run(["actions"], {"obs": obs[a][None].astype(np.float32)})[0][0]
-                       for a in zoo.agents}
+            actions = {}
+            for a in zoo.agents:
+                feed = {"obs": obs[a][None].astype(np.float32)} | ({"h_in": hidden[a]} if a in hidden else {})
+                out = pilots[a].run(["actions", "h_out"] if a in hidden else ["actions"], feed)
+                actions[a] = out[0][0]
+                if a in hidden:
+                    hidden[a] = out[1]
             obs, rewards, terminations, truncations, infos = zoo.step(actions)
             steps += 1
         info = next(iter(infos.values()))

@@ -87,6 +87,9 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
     """The plain dict rsl-rl's OnPolicyRunner takes (a fresh one per runner: rsl-rl writes into it)."""
     model = {"class_name": "MLPModel", "hidden_dims": list(ppo.hidden_dims), "activation": ppo.activation,
              "obs_normalization": ppo.obs_normalization}
+    if ppo.rnn_hidden_dim > 0:
+        model |= {"class_name": "RNNModel", "rnn_type": "gru", "rnn_hidden_dim": ppo.rnn_hidden_dim,
+                  "rnn_num_layers": 1}
     return {
         "algorithm": {"class_name": "PPO", "learning_rate": ppo.learning_rate, "gamma": ppo.gamma, "lam": ppo.lam,
                       "clip_param": ppo.clip_param, "num_learning_epochs": ppo.num_learning_epochs,

@@ -238,6 +238,9 @@ class PPOConfig:
     """Initial Gaussian std, m/s (rsl-rl's default; ours to change)."""
     obs_normalization: bool = False
     """Empirical observation normalisation (ours)."""
+    rnn_hidden_dim: int = 0
+    """GRU memory between the observation and the MLP, hidden units (ours; 0 = none: the paper's feed-forward
+    policy). rsl-rl's ``RNNModel`` for actor and critic, trained on whole rollout trajectories."""
     mixed_precision: bool = False
     """bfloat16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``; ours): faster where the CPU has
     AMX/AVX-512 bf16, rollouts and evaluation stay float32."""
@@ -455,6 +458,8 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
     for key in ("num_learning_epochs", "num_mini_batches", "num_envs", "num_steps_per_env", "save_interval"):
         if getattr(ppo, key) < 1:
             raise ConfigError(f"{prefix}.{key}", f"must be at least 1, got {getattr(ppo, key)}")
+    if ppo.rnn_hidden_dim < 0:
+        raise ConfigError(f"{prefix}.rnn_hidden_dim", f"must be zero (no memory) or positive, got {ppo.rnn_hidden_dim}")
     if not ppo.hidden_dims or min(ppo.hidden_dims) < 1:
         raise ConfigError(f"{prefix}.hidden_dims", f"must be a non-empty list of positive sizes, got {ppo.hidden_dims}")
     _choice(f"{prefix}.schedule", ppo.schedule, ("fixed", "adaptive"))
@@ -500,6 +505,9 @@ def validate(cfg: Config) -> None:
         validate_ppo(cfg.ppo)
     if isinstance(getattr(cfg, "chain", None), ChainConfig):
         validate_chain(cfg.chain, cfg.env.num_uavs)
+        if cfg.ppo.rnn_hidden_dim > 0 and cfg.chain.imitation_steps > 0:
+            raise ConfigError("chain.imitation_steps", "fits a feed-forward actor to single APF steps: set it to 0 "
+                              "with ppo.rnn_hidden_dim > 0")
     seed = getattr(cfg, "seed", None)
     if seed is not None and not 0 <= seed < 2**32:  # the training episode stream hashes its low 32 bits
         raise ConfigError("seed", f"must be in [0, 2**32), got {seed}")

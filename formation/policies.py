@@ -4,6 +4,8 @@ A policy file holds an rsl-rl ``MLPModel`` actor as plain tensors (linear layers
 activation name), so it loads with ``torch.load(..., weights_only=True)`` and cannot execute code. The
 :class:`FrozenPolicies` controller stacks the weights of P policies and evaluates them together with
 ``torch.baddbmm`` (one matrix product per layer for all policies), deterministic mean action, no heuristic.
+An ``RNNModel`` actor with a one-layer GRU (``ppo.rnn_hidden_dim``) adds a ``gru`` entry (its four weight
+tensors); the controller then keeps each policy's hidden state per env, zeroed when the env resets.
 """
 
 from __future__ import annotations
@@ -32,15 +34,26 @@ def policy_from_actor(actor: torch.nn.Module, activation: str) -> dict:
     layer_ids = sorted({int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k))})
     weights = [state[f"mlp.{i}.weight"] for i in layer_ids]
     biases = [state[f"mlp.{i}.bias"] for i in layer_ids]
-    obs_dim = weights[0].shape[1]
+    gru = None
+    if "rnn.rnn.weight_ih_l0" in state:
+        if "rnn.rnn.weight_ih_l1" in state or not isinstance(actor.rnn.rnn, torch.nn.GRU):
+            raise PolicyError("only a one-layer GRU memory can be frozen into a policy file")
+        gru = {k: state[f"rnn.rnn.{k}_l0"] for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")}
+    obs_dim = (gru["weight_ih"] if gru else weights[0]).shape[1]
     normalizer = getattr(actor, "obs_normalizer", None)
     if "obs_normalizer._mean" in state:
         mean, std = state["obs_normalizer._mean"].reshape(obs_dim), state["obs_normalizer._std"].reshape(obs_dim)
         eps = float(normalizer.eps)
     else:
         mean, std, eps = torch.zeros(obs_dim), torch.ones(obs_dim), 0.0
-    return {"format": POLICY_FORMAT, "activation": activation, "weights": weights, "biases": biases,
-            "obs_mean": mean, "obs_std": std, "obs_eps": eps}
+    policy = {"format": POLICY_FORMAT, "activation": activation, "weights": weights, "biases": biases,
+              "obs_mean": mean, "obs_std": std, "obs_eps": eps}
+    return policy | {"gru": gru} if gru else policy
+
+
+def policy_obs_dim(policy: dict) -> int:
+    """Observation size a policy expects."""
+    return (policy["gru"]["weight_ih"] if "gru" in policy else policy["weights"][0]).shape[1]
 
 
 def save_policy(policy: dict, path: str | Path) -> None:
@@ -65,7 +78,7 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
         raise PolicyError(f"policy file {path} is unreadable ({reason})") from err
     if not isinstance(policy, dict) or policy.get("format") != POLICY_FORMAT or "weights" not in policy:
         raise PolicyError(f"policy file {path} is not a policy of this project")
-    got_obs, got_act = policy["weights"][0].shape[1], policy["weights"][-1].shape[0]
+    got_obs, got_act = policy_obs_dim(policy), policy["weights"][-1].shape[0]
     if obs_dim is not None and got_obs != obs_dim:
         raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {obs_dim}")
     if got_act != action_dim:
@@ -76,16 +89,25 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
     return policy
 
 
-def policy_forward(policy: dict, obs: torch.Tensor) -> torch.Tensor:
-    """Mean action of one policy, (B, 3), from observations (B, obs_dim): the per-policy reference."""
+def policy_forward(policy: dict, obs: torch.Tensor, hidden: torch.Tensor | None = None
+                   ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Mean action of one policy, (B, 3), from observations (B, obs_dim): the per-policy reference.
+
+    A recurrent policy takes and returns its hidden state too, ``(actions, hidden)`` with hidden (B, H)
+    (zeros at an episode's start; ``None`` means zeros), computed with ``torch.nn.GRUCell``."""
     act = _ACTIVATIONS[policy["activation"]]
     x = (obs - policy["obs_mean"].to(obs)) / (policy["obs_std"].to(obs) + policy["obs_eps"])
+    if "gru" in policy:
+        gru = policy["gru"]
+        cell = torch.nn.GRUCell(gru["weight_ih"].shape[1], gru["weight_hh"].shape[1]).to(obs)
+        cell.load_state_dict(gru)
+        x = hidden = cell(x, hidden)
     last = len(policy["weights"]) - 1
     for i, (w, b) in enumerate(zip(policy["weights"], policy["biases"], strict=True)):
         x = F.linear(x, w.to(obs), b.to(obs))
         if i < last:
             x = act(x)
-    return x
+    return (x, hidden) if "gru" in policy else x
 
 
 class FrozenPolicies:
@@ -100,7 +122,8 @@ class FrozenPolicies:
         stack = [policies[u] for u in self.uavs]
         shapes = {tuple(tuple(w.shape) for w in p["weights"]) for p in stack}
         activations = {p["activation"] for p in stack}
-        if len(shapes) != 1 or len(activations) != 1:
+        memory = {tuple(p["gru"]["weight_hh"].shape) if "gru" in p else None for p in stack}
+        if len(shapes) != 1 or len(activations) != 1 or len(memory) != 1:
             raise ValueError("frozen policies must share one architecture to be stacked")
         self.activation = _ACTIVATIONS[activations.pop()]
         self.weights = [torch.stack([p["weights"][i] for p in stack]).transpose(1, 2).contiguous().to(device)
@@ -110,10 +133,28 @@ class FrozenPolicies:
         self.mean = torch.stack([p["obs_mean"] for p in stack]).unsqueeze(1).to(device)
         self.scale = 1.0 / (torch.stack([p["obs_std"] for p in stack]).unsqueeze(1).to(device)
                             + torch.tensor([p["obs_eps"] for p in stack], device=device).view(-1, 1, 1))
+        self.gru = None  # stacked GRU weights, transposed for baddbmm: (P, in, 3H), biases (P, 1, 3H)
+        self.hidden: torch.Tensor | None = None  # (P, E, H), allocated at the first step
+        if memory != {None}:
+            self.gru = {k: torch.stack([p["gru"][k] for p in stack]).to(device) for k in stack[0]["gru"]}
+            for k in ("weight_ih", "weight_hh"):
+                self.gru[k] = self.gru[k].transpose(1, 2).contiguous()
+            for k in ("bias_ih", "bias_hh"):
+                self.gru[k] = self.gru[k].unsqueeze(1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Mean actions (P, B, 3) of the P policies from their observations (P, B, obs_dim)."""
+        """Mean actions (P, B, 3) of the P policies from their observations (P, B, obs_dim); recurrent
+        policies advance their hidden state one step."""
         x = (obs - self.mean) * self.scale
+        if self.gru is not None:
+            g = self.gru
+            if self.hidden is None or self.hidden.shape[1] != x.shape[1]:
+                self.hidden = x.new_zeros(x.shape[0], x.shape[1], g["weight_hh"].shape[1])
+            i_r, i_z, i_n = torch.baddbmm(g["bias_ih"], x, g["weight_ih"]).chunk(3, -1)
+            h_r, h_z, h_n = torch.baddbmm(g["bias_hh"], self.hidden, g["weight_hh"]).chunk(3, -1)
+            r, z = torch.sigmoid(i_r + h_r), torch.sigmoid(i_z + h_z)
+            n = torch.tanh(i_n + r * h_n)
+            x = self.hidden = torch.lerp(n, self.hidden, z)  # (1 - z) * n + z * h, as torch's GRU
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             x = torch.baddbmm(b, x, w)
@@ -128,4 +169,5 @@ class FrozenPolicies:
         return actions
 
     def reset(self, env_ids: torch.Tensor) -> None:
-        pass
+        if self.hidden is not None:
+            self.hidden[:, env_ids] = 0.0

@@ -108,18 +108,22 @@ def test_gymnasium_id_still_passes_check_env():
 
 
 # ---------------------------------------------------------------- exported policies
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> Path:
-    """A tiny finished chain (3 UAVs, one stage each, observation normalisation on) with its exports."""
-    run_dir = tmp_path_factory.mktemp("run")
+def _tiny_run(run_dir: Path, rnn_hidden_dim: int = 0) -> Path:
     cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=60),
                       chain=ChainConfig(rounds=0, steps_per_stage=256, stage_eval_episodes=0),
-                      ppo=PPOConfig(num_envs=16, num_steps_per_env=8, obs_normalization=True, init_std=0.3),
+                      ppo=PPOConfig(num_envs=16, num_steps_per_env=8, obs_normalization=True, init_std=0.3,
+                                    rnn_hidden_dim=rnn_hidden_dim),
                       sim=SimConfig(compile="off"), eval=EvalConfig(episodes=3, batch_size=3, progress=False))
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
     torch.set_num_threads(1)
     ChainTrainer(cfg, run_dir, progress=False).run()
     return run_dir
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    """A tiny finished chain (3 UAVs, one stage each, observation normalisation on) with its exports."""
+    return _tiny_run(tmp_path_factory.mktemp("run"))
 
 
 def test_onnx_exports_give_the_torch_policy_actions(tiny_run):
@@ -156,6 +160,35 @@ def test_fly_onnx_example_agrees_with_the_project_evaluation(tiny_run):
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     assert re.search(r"^success: \d/1$", out.stdout, re.M)
+
+
+def test_fly_onnx_example_carries_a_recurrent_policys_memory(tmp_path):
+    """GRU policies (``ppo.rnn_hidden_dim``): their ONNX exports take and return the hidden state; the example
+    flies them episode for episode as the project's evaluation does."""
+    run_dir = _tiny_run(tmp_path, rnn_hidden_dim=8)
+    session = ort.InferenceSession(str(run_dir / "export" / "uav0.onnx"))
+    assert [i.name for i in session.get_inputs()] == ["obs", "h_in"]
+    policy = load_policy(run_dir / "policies" / "uav0.pt")
+    obs = torch.randn(6, 1, 33, generator=torch.Generator().manual_seed(0)) * 2.0
+    h_onnx, h_torch = np.zeros((1, 1, 8), np.float32), None
+    for t in range(6):
+        onnx_action, h_onnx = session.run(["actions", "h_out"], {"obs": obs[t].numpy(), "h_in": h_onnx})
+        torch_action, h_torch = policy_forward(policy, obs[t], h_torch)
+        np.testing.assert_allclose(onnx_action, torch_action.detach().numpy(), atol=1e-5, rtol=0)
+    forgetful = session.run(["actions"], {"obs": obs[5].numpy(), "h_in": np.zeros((1, 1, 8), np.float32)})[0]
+    assert np.abs(forgetful - onnx_action).max() > 1e-4  # the memory changes the action
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        from fly_onnx import fly
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    rows = fly(run_dir, episodes=3, seed=0)
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=60),
+                      eval=EvalConfig(episodes=3, batch_size=3, seed=0, progress=False))
+    policies = {u: load_policy(run_dir / "policies" / f"uav{u}.pt") for u in range(3)}
+    assert all("gru" in p for p in policies.values())
+    reference = run_episodes(cfg, make_frozen_pilots(cfg, policies))
+    assert [(r["success"], r["steps"]) for r in rows] == [(r["success"], r["steps"]) for r in reference]
 
 
 def test_readme_onnx_example_runs(tiny_run):

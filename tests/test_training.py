@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from rsl_rl.models import MLPModel
+from rsl_rl.models import MLPModel, RNNModel
 from tensordict import TensorDict
 
 from formation.apf import APF
@@ -29,12 +29,13 @@ TINY = ["env.num_uavs=3", "chain.order=[1,0]", "chain.rounds=1", "chain.steps_pe
         "eval.batch_size=6", "env.max_steps=60", "eval.progress=false", "sim.compile=off"]
 
 
-def make_actor(obs_dim: int, normalize: bool) -> MLPModel:
+def make_actor(obs_dim: int, normalize: bool, rnn_hidden_dim: int = 0) -> MLPModel:
     obs = TensorDict({"policy": torch.zeros(4, obs_dim)}, batch_size=[4])
-    cfg = train_cfg_dict(PPOConfig(obs_normalization=normalize))["actor"]
-    actor = MLPModel(obs, {"actor": ["policy"]}, "actor", 3, hidden_dims=cfg["hidden_dims"],
-                     activation=cfg["activation"], obs_normalization=normalize,
-                     distribution_cfg=cfg["distribution_cfg"])
+    cfg = train_cfg_dict(PPOConfig(obs_normalization=normalize, rnn_hidden_dim=rnn_hidden_dim))["actor"]
+    memory = {k: cfg[k] for k in ("rnn_type", "rnn_hidden_dim", "rnn_num_layers") if k in cfg}
+    actor = (RNNModel if memory else MLPModel)(obs, {"actor": ["policy"]}, "actor", 3, hidden_dims=cfg["hidden_dims"],
+                                               activation=cfg["activation"], obs_normalization=normalize,
+                                               distribution_cfg=cfg["distribution_cfg"], **memory)
     if normalize:
         actor.obs_normalizer.update(torch.randn(64, obs_dim) * 3 + 1)
     return actor
@@ -53,6 +54,38 @@ def test_frozen_policies_in_one_batched_call_equal_each_policy_alone():
             rsl = actors[[0, 2, 5, 7].index(u)](TensorDict({"policy": obs[p]}, batch_size=[50]))
         torch.testing.assert_close(batched[p], alone, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(alone, rsl, atol=1e-5, rtol=1e-5)
+
+
+def test_recurrent_frozen_policies_keep_a_hidden_state_per_env_and_forget_it_on_reset(tmp_path):
+    torch.manual_seed(1)
+    actors = [make_actor(33, normalize=(i == 0), rnn_hidden_dim=16) for i in range(3)]
+    uavs = [1, 4, 6]
+    policies = {u: policy_from_actor(a, "relu") for u, a in zip(uavs, actors, strict=True)}
+    save_policy(policies[4], tmp_path / "p.pt")
+    assert load_policy(tmp_path / "p.pt", obs_dim=33)["gru"]["weight_hh"].shape == (48, 16)
+    frozen = FrozenPolicies(policies, "cpu")
+    mlp = policy_from_actor(make_actor(33, True), "relu")
+    with pytest.raises(ValueError, match="one architecture"):
+        FrozenPolicies({0: mlp, 1: policies[1]}, "cpu")
+    envs, hidden = 20, [None] * 3
+    with torch.inference_mode():
+        for t in range(6):
+            obs = torch.randn(3, envs, 33)
+            batched = frozen.forward(obs)
+            for p, actor in enumerate(actors):
+                alone, hidden[p] = policy_forward(policies[uavs[p]], obs[p], hidden[p])
+                rsl = actor(TensorDict({"policy": obs[p]}, batch_size=[envs]))
+                torch.testing.assert_close(batched[p], alone, atol=1e-5, rtol=1e-5)
+                torch.testing.assert_close(alone, rsl, atol=1e-5, rtol=1e-5)
+            if t == 2:  # envs 3 and 7 end their episodes: every policy forgets them, the others remember
+                dones = torch.zeros(envs, dtype=torch.long)
+                dones[[3, 7]] = 1
+                frozen.reset(dones.nonzero().squeeze(-1))
+                for p, actor in enumerate(actors):
+                    actor.reset(dones)
+                    hidden[p] = hidden[p].clone()
+                    hidden[p][[3, 7]] = 0.0
+                assert (frozen.hidden[:, [3, 7]] == 0).all() and (frozen.hidden[:, 0] != 0).all()
 
 
 def test_policy_files_load_safely_and_reject_the_wrong_task(tmp_path):
@@ -212,6 +245,25 @@ def test_simultaneous_baselines_spend_the_chain_budget(mode, tmp_path):
     chain = ChainTrainer(chain_cfg, tmp_path / "chain", progress=False)
     assert rows[-1]["total_learner_steps"] == len(chain.stages) * chain.iterations * chain.samples_per_iteration
     assert set(trainer.policies()) == {0, 1}
+
+
+@pytest.mark.parametrize("mode", ["chain", "simultaneous_shared"])
+def test_a_recurrent_chain_trains_flies_frozen_teammates_and_evaluates(mode, tmp_path):
+    from formation.chain import ChainTrainer, make_frozen_pilots
+    from formation.evaluate import run_episodes
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 1, 256, 0
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env, cfg.ppo.rnn_hidden_dim = 16, 8, 8
+    cfg.eval.episodes, cfg.eval.batch_size, cfg.eval.progress = 4, 4, False
+    trainer = ChainTrainer(cfg, tmp_path / mode, progress=False)
+    trainer.run()
+    policies = trainer.policies()
+    assert set(policies) == {0, 1} and all(p["gru"]["weight_hh"].shape == (24, 8) for p in policies.values())
+    assert (tmp_path / mode / "export" / "uav0.pt").is_file() and (tmp_path / mode / "export" / "uav1.onnx").is_file()
+    rows = run_episodes(cfg, make_frozen_pilots(cfg, policies))
+    assert len(rows) == 4 and all(r["steps"] >= 1 for r in rows)
 
 
 def test_warm_start_begins_a_uav_from_the_policy_trained_before_it(tmp_path):

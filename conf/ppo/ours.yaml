@@ -33,6 +33,8 @@ activation: relu
 init_std: 0.3
 # empirical observation normalisation, bool (ours: on)
 obs_normalization: true
+# GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)
+rnn_hidden_dim: 0
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
 # parallel envs of the learner, count (ours: 256, so a 1 M stage gets 163 updates instead of 41)

@@ -33,6 +33,8 @@ activation: relu
 init_std: 1.0
 # empirical observation normalisation, bool (ours)
 obs_normalization: false
+# GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)
+rnn_hidden_dim: 0
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
 # parallel envs of the learner, count (ours)
