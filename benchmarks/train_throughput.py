@@ -1,13 +1,15 @@
 """Learner samples/s of one chain stage: APF teammates vs 8 frozen policies, split into its parts.
 
     python benchmarks/train_throughput.py [--envs 256 1024 4096] [--iterations 6] [--threads 2] [--compile auto]
-                                          [--mixed-precision off on]
+                                          [--mixed-precision off on] [--gather once rsl]
 
 For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env,
 5 epochs, 4 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into
 simulation, teammate inference (APF or the batched frozen policies), the learner's own inference and
 bookkeeping, and the PPO update. ``--mixed-precision off on`` measures both settings of ``ppo.mixed_precision``
-(bfloat16 autocast in the PPO update). Prints a markdown table.
+(bfloat16 autocast in the PPO update); ``--gather once rsl`` measures our mini-batches gathered once per update
+(:func:`formation.chain.gather_once_mini_batches`, the default) against rsl-rl's own generator, which gathers them
+again every epoch (the same batches). Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from types import MethodType
 
 import torch
+from rsl_rl.storage import RolloutStorage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -31,8 +35,8 @@ from formation.learner_env import LearnerVecEnv  # noqa: E402
 from formation.policies import FrozenPolicies, policy_from_actor  # noqa: E402
 
 
-def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False
-            ) -> dict:
+def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False,
+            gather: str = "once") -> dict:
     cfg = TrainConfig()
     cfg.ppo.num_envs = num_envs
     cfg.ppo.mixed_precision = mixed_precision
@@ -43,6 +47,8 @@ def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, m
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots.assign(learner, None), num_envs, device=device,
                          compile=compile_mode)
     runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, "cpu")
+    if gather == "rsl":
+        runner.alg.storage.mini_batch_generator = MethodType(RolloutStorage.mini_batch_generator, runner.alg.storage)
     if teammates == "policies":
         policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation)
         mates = [u for u in range(n) if u != learner]
@@ -79,21 +85,24 @@ def main() -> None:
     parser.add_argument("--compile", default="auto", choices=["auto", "on", "off"])
     parser.add_argument("--mixed-precision", nargs="+", default=["off"], choices=["off", "on"],
                         help="ppo.mixed_precision settings to measure")
+    parser.add_argument("--gather", nargs="+", default=["once"], choices=["once", "rsl"],
+                        help="mini-batch gathering: ours once per update, or rsl-rl's once per epoch")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# train throughput: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"{args.threads} threads, compile={args.compile}, 1 learner + 8 teammates, 24 steps/env, 5x4 updates")
-    print("| num_envs | teammates | mixed precision | learner samples/s | sim % | teammates % | learner act % "
-          "| PPO update % | PPO update, s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| num_envs | teammates | gather | mixed precision | learner samples/s | sim % | teammates % "
+          "| learner act % | PPO update % | PPO update, s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for num_envs in args.envs:
         for teammates in ("apf", "policies"):
-            for mixed in args.mixed_precision:
-                m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on")
-                share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
-                print(f"| {num_envs} | {'APF' if teammates == 'apf' else '8 frozen policies'} | {mixed} | "
-                      f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
-                      f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
+            for gather in args.gather:
+                for mixed in args.mixed_precision:
+                    m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on", gather)
+                    share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
+                    print(f"| {num_envs} | {'APF' if teammates == 'apf' else '8 frozen policies'} | {gather} | "
+                          f"{mixed} | {m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
+                          f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

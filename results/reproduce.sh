@@ -41,9 +41,10 @@ declare -A ARM=(
   [chain_select]="experiment=ours_imitation chain.select_every=50"
   [ours_shared]="experiment=ours chain.mode=simultaneous_shared"
   [ours_independent]="experiment=ours chain.mode=simultaneous_independent"
+  [ours_shared_gru]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
-       simultaneous_independent ours_independent chain_select"
+       simultaneous_independent ours_independent chain_select ours_shared_gru"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
