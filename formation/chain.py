@@ -114,8 +114,8 @@ def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num
     rsl-rl draws one permutation per update and cuts it into the same mini-batches in every epoch, gathering
     each field again each epoch with advanced indexing. This yields the same batches in the same order from the
     same random draw (tested), gathered once with ``index_select``; fresh ``Batch`` objects each epoch, so
-    rsl-rl's per-batch reassignments do not carry over. It took the gathering from 13% of the PPO update to
-    about 2% here (4096 envs).
+    rsl-rl's per-batch reassignments do not carry over. In a profile of the update at 4096 envs the gathering
+    went from 13% of its time to under 1%.
     """
     if storage.training_type != "rl":
         raise ValueError("This function is only available for reinforcement learning training.")
