@@ -156,6 +156,9 @@ def test_gathered_once_mini_batches_equal_rsl_rls_own_and_the_runner_uses_them()
             torch.testing.assert_close(p, q, rtol=0, atol=0)
     assert not torch.equal(ours[0].actions, ours[1].actions)  # different mini-batches within an epoch
     runner.alg.update()  # and rsl-rl's update runs on them
+    assert not runner.alg.use_mixed_precision
+    ppo.mixed_precision = True
+    assert StageRunner(venv, train_cfg_dict(ppo), None, "cpu").alg.use_mixed_precision  # the option reaches rsl-rl
 
 
 def test_heuristic_is_added_to_the_learner_action_before_clipping():
