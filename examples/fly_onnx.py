@@ -43,11 +43,13 @@ def fly(run_dir: str | Path, episodes: int = 10, seed: int = 0) -> list[dict]:
         while zoo.agents:
             actions = {}
             for a in zoo.agents:
-                feed = {"obs": obs[a][None].astype(np.float32)} | ({"h_in": hidden[a]} if a in hidden else {})
-                out = pilots[a].run(["actions", "h_out"] if a in hidden else ["actions"], feed)
-                actions[a] = out[0][0]
+                feed = {"obs": obs[a][None].astype(np.float32)}
                 if a in hidden:
-                    hidden[a] = out[1]
+                    feed["h_in"] = hidden[a]
+                actions[a], *state = pilots[a].run(None, feed)  # every output: actions (and h_out)
+                actions[a] = actions[a][0]
+                if a in hidden:
+                    hidden[a] = state[0]
             obs, rewards, terminations, truncations, infos = zoo.step(actions)
             steps += 1
         info = next(iter(infos.values()))

@@ -144,18 +144,25 @@ def test_onnx_exports_give_the_torch_policy_actions(tiny_run):
             np.testing.assert_allclose(jit(obs).numpy(), policy_forward(policy, obs).numpy(), atol=1e-5, rtol=0)
 
 
-def test_fly_onnx_example_agrees_with_the_project_evaluation(tiny_run):
+def assert_fly_onnx_agrees_with_the_evaluation(run_dir: Path) -> dict[int, dict]:
+    """``examples/fly_onnx.py`` on 3 episodes of seed 0 gives the outcomes of the project's evaluation of the
+    run's policy files on the same episodes; returns those policies."""
     sys.path.insert(0, str(ROOT / "examples"))
     try:
         from fly_onnx import fly
     finally:
         sys.path.remove(str(ROOT / "examples"))
-    rows = fly(tiny_run, episodes=3, seed=0)
+    rows = fly(run_dir, episodes=3, seed=0)
     cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=60),
                       eval=EvalConfig(episodes=3, batch_size=3, seed=0, progress=False))
-    policies = {u: load_policy(tiny_run / "policies" / f"uav{u}.pt") for u in range(3)}
+    policies = {u: load_policy(run_dir / "policies" / f"uav{u}.pt") for u in range(3)}
     reference = run_episodes(cfg, make_frozen_pilots(cfg, policies))
     assert [(r["success"], r["steps"]) for r in rows] == [(r["success"], r["steps"]) for r in reference]
+    return policies
+
+
+def test_fly_onnx_example_agrees_with_the_project_evaluation(tiny_run):
+    assert_fly_onnx_agrees_with_the_evaluation(tiny_run)
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "fly_onnx.py"), str(tiny_run), "--episodes", "1"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
@@ -177,18 +184,8 @@ def test_fly_onnx_example_carries_a_recurrent_policys_memory(tmp_path):
         np.testing.assert_allclose(onnx_action, torch_action.detach().numpy(), atol=1e-5, rtol=0)
     forgetful = session.run(["actions"], {"obs": obs[5].numpy(), "h_in": np.zeros((1, 1, 8), np.float32)})[0]
     assert np.abs(forgetful - onnx_action).max() > 1e-4  # the memory changes the action
-    sys.path.insert(0, str(ROOT / "examples"))
-    try:
-        from fly_onnx import fly
-    finally:
-        sys.path.remove(str(ROOT / "examples"))
-    rows = fly(run_dir, episodes=3, seed=0)
-    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=60),
-                      eval=EvalConfig(episodes=3, batch_size=3, seed=0, progress=False))
-    policies = {u: load_policy(run_dir / "policies" / f"uav{u}.pt") for u in range(3)}
+    policies = assert_fly_onnx_agrees_with_the_evaluation(run_dir)
     assert all("gru" in p for p in policies.values())
-    reference = run_episodes(cfg, make_frozen_pilots(cfg, policies))
-    assert [(r["success"], r["steps"]) for r in rows] == [(r["success"], r["steps"]) for r in reference]
 
 
 def test_readme_onnx_example_runs(tiny_run):
