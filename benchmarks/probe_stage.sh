@@ -25,10 +25,17 @@ declare -A PROBE=(
   [ours_no_heuristic]="experiment=ours heuristic=off"
   [imitation_bf16]="experiment=ours_imitation ppo.mixed_precision=true"
   [ours_gru]="experiment=ours ppo.rnn_hidden_dim=64"
+  [residual]="experiment=ours ppo.residual=apf"
+  [residual_no_heuristic]="experiment=ours ppo.residual=apf heuristic=off"
+  [residual_std_01]="experiment=ours ppo.residual=apf ppo.init_std=0.1"
+  [residual_std_01_no_heuristic]="experiment=ours ppo.residual=apf ppo.init_std=0.1 heuristic=off"
+  [residual_std_005_no_heuristic]="experiment=ours ppo.residual=apf ppo.init_std=0.05 heuristic=off"
+  [residual_shared]="experiment=ours chain.mode=simultaneous_shared ppo.residual=apf ppo.init_std=0.1 heuristic=off"
 )
 PROBES=${PROBES:-ours entropy_005 entropy_01 arrival_100 entropy_arrival collision_300 obstacle_02_collision_300
                   epochs_10 imitation_alone imitation_std_01 ours_imitation imitation_entropy imitation_no_heuristic
-                  ours_no_heuristic imitation_bf16 ours_gru}
+                  ours_no_heuristic imitation_bf16 ours_gru residual residual_no_heuristic
+                  residual_std_01 residual_std_01_no_heuristic residual_std_005_no_heuristic residual_shared}
 for name in $PROBES; do
   for seed in $SEEDS; do
     dir="$OUT/$name/seed$seed"

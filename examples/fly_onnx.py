@@ -30,7 +30,11 @@ from formation.pettingzoo import parallel_env  # noqa: E402
 def fly(run_dir: str | Path, episodes: int = 10, seed: int = 0) -> list[dict]:
     """Fly ``episodes`` evaluation episodes of ``seed`` with the ONNX policies of ``run_dir``; one row each."""
     run_dir = Path(run_dir)
-    env_options = yaml.safe_load((run_dir / "config.yaml").read_text())["env"]  # the run's world
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    if config.get("ppo", {}).get("residual", "none") != "none":
+        raise SystemExit(f"error: {run_dir} trained residual policies (ppo.residual={config['ppo']['residual']}): "
+                         "their ONNX files are corrections to the APF's action, which this example does not fly")
+    env_options = config["env"]  # the run's world
     zoo = parallel_env(env=env_options, split="eval")
     pilots = {agent: ort.InferenceSession(str(run_dir / "export" / f"uav{i}.onnx"))
               for i, agent in enumerate(zoo.possible_agents)}

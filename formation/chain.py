@@ -39,7 +39,7 @@ from formation.controllers import Pilots
 from formation.imitation import apf_demonstrations, fit_actor
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
-from formation.policies import FrozenPolicies, load_policy, policy_from_actor, save_policy
+from formation.policies import FrozenPolicies, PolicyError, load_policy, policy_from_actor, save_policy
 from formation.rollouts import TrainingRecorder, World, run_metadata
 from formation.sim import ForestSim
 
@@ -213,6 +213,8 @@ class ChainTrainer:
         self.iterations = max(1, math.ceil(cfg.chain.steps_per_stage / (samples_per_step * cfg.ppo.num_steps_per_env)))
         self.samples_per_iteration = samples_per_step * cfg.ppo.num_steps_per_env
         self._demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None
+        self.policy_extras = {"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if cfg.ppo.residual == "apf" else {})
+        """What every policy file of this run records besides its weights."""
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -250,7 +252,8 @@ class ChainTrainer:
     def _pilots(self, sim_envs: int, learners: list[int]) -> Pilots:
         cfg = self.cfg
         n = cfg.env.num_uavs
-        pilots = Pilots(n, APF(cfg.apf, cfg.env, sim_envs, n, self.device))
+        apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device)
+        pilots = Pilots(n, apf, base=apf if cfg.ppo.residual == "apf" else None)
         frozen = {u: p for u, p in self.policies().items() if u not in learners}
         if frozen and cfg.chain.mode == "chain":
             pilots.assign(sorted(frozen), FrozenPolicies(frozen, self.device))
@@ -301,6 +304,8 @@ class ChainTrainer:
             bar.update(done_before)
         elif previous is not None:
             _load_checkpoint(runner, previous, load_cfg={"actor": True, "critic": True, "optimizer": True})
+        if checkpoint is None and previous is None and cfg.ppo.residual != "none":
+            zero_last_layer(runner.alg.actor)
         warmup_until = 0
         if previous is None and stage.uav >= 0 and self.cfg.chain.imitation_steps > 0:
             if checkpoint is None:
@@ -315,7 +320,7 @@ class ChainTrainer:
         selection = None
         if cfg.chain.select_every > 0 and self.stage_eval is not None:
             selection = _Selection(stage_dir, learners, self.policies(), self.stage_eval, stage.index,
-                                   cfg.ppo.activation)
+                                   cfg.ppo.activation, self.policy_extras)
             if done_before == 0:
                 selection.score(runner, 0)  # the stage's start: the imitated actor or the previous round's policy
         if remaining > 0:
@@ -330,7 +335,7 @@ class ChainTrainer:
         runner.save(str(stage_dir / "final.pt"))
         for old in stage_dir.glob("model_*.pt"):
             old.unlink()
-        policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation) | {"num_uavs": cfg.env.num_uavs}
+        policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation) | self.policy_extras
         for u in learners:
             save_policy(policy, self.policy_dir / f"uav{u}.pt")
         if self._last_stage_of(stage):
@@ -391,7 +396,8 @@ class ChainTrainer:
         stage_dir = self.run_dir / "stages" / stage.name
         stage_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
-        venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, Pilots(n, None), cfg.ppo.num_envs,
+        base = APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device) if cfg.ppo.residual == "apf" else None
+        venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, Pilots(n, None, base=base), cfg.ppo.num_envs,
                              device=self.device, seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
         group = IndependentLearners(venv, cfg.ppo, self.device)
         try:
@@ -399,6 +405,9 @@ class ChainTrainer:
         except Exception as err:  # noqa: BLE001 - truncated or foreign checkpoints raise many types
             raise RunError(f"a checkpoint of {stage_dir} or the stage before it is unreadable or does not fit "
                            f"this run ({type(err).__name__})") from err
+        if done_before == 0 and self._previous_dir(stage) is None and cfg.ppo.residual != "none":
+            for runner in group.runners:
+                zero_last_layer(runner.alg.actor)
         self._trim_log(stage, done_before)
         bar = tqdm(total=self.iterations, initial=done_before, unit="it", disable=not self.progress,
                    desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]")
@@ -424,7 +433,7 @@ class ChainTrainer:
         for old in stage_dir.glob("uav*/model_*.pt"):
             old.unlink()
         for u, runner in enumerate(group.runners):
-            policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation) | {"num_uavs": n}
+            policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation) | self.policy_extras
             save_policy(policy, self.policy_dir / f"uav{u}.pt")
             if self._last_stage_of(stage):
                 self._export(runner, [u])
@@ -519,9 +528,9 @@ class _Selection:
     """
 
     def __init__(self, stage_dir: Path, learners: list[int], others: dict[int, dict],
-                 evaluate: Callable[[dict[int, dict], int], dict], stage: int, activation: str):
-        self.dir, self.learners, self.evaluate, self.stage, self.activation = stage_dir, learners, evaluate, stage, \
-            activation
+                 evaluate: Callable[[dict[int, dict], int], dict], stage: int, activation: str, extras: dict):
+        self.dir, self.learners, self.evaluate, self.stage = stage_dir, learners, evaluate, stage
+        self.activation, self.extras = activation, extras
         self.others = {u: p for u, p in others.items() if u not in learners}
         path = stage_dir / "selection.json"
         self.record = json.loads(path.read_text()) if path.exists() else {"scores": [], "best": None}
@@ -529,7 +538,7 @@ class _Selection:
     def score(self, runner: StageRunner, iteration: int) -> None:
         if any(row["iteration"] == iteration for row in self.record["scores"]):
             return
-        policy = policy_from_actor(runner.alg.get_policy(), self.activation)
+        policy = policy_from_actor(runner.alg.get_policy(), self.activation) | self.extras
         metrics = self.evaluate(self.others | {u: policy for u in self.learners}, self.stage)
         success = metrics["success_rate"]
         self.record["scores"].append({"iteration": iteration, "success_rate": success})
@@ -642,11 +651,25 @@ class _RewardBuffer:
         self._sum[ended] = 0.0
 
 
+def zero_last_layer(actor: torch.nn.Module) -> None:
+    """Zero the output layer of an rsl-rl actor, so its mean action is 0: a residual policy starts as its base."""
+    last = [m for m in actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+
+
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:
-    """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF."""
+    """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF. Residual policies (their
+    files record ``base: apf``) fly on top of the APF; a run's policies must agree on that."""
+    bases = {p.get("base") for p in policies.values()}
+    if len(bases) > 1:
+        raise PolicyError("the policies mix residual (base apf) and plain ones: they come from different runs")
+    residual = bases == {"apf"}
 
     def build(sim: ForestSim) -> Pilots:
-        pilots = Pilots(sim.num_uavs, APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device))
+        apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device)
+        pilots = Pilots(sim.num_uavs, apf, base=apf if residual else None)
         if policies:
             pilots.assign(sorted(policies), FrozenPolicies(policies, sim.device))
         return pilots

@@ -241,6 +241,9 @@ class PPOConfig:
     rnn_hidden_dim: int = 0
     """GRU memory between the observation and the MLP, hidden units (ours; 0 = none: the paper's feed-forward
     policy). rsl-rl's ``RNNModel`` for actor and critic, trained on whole rollout trajectories."""
+    residual: str = "none"
+    """none (the paper's: the policy's action is the UAV's velocity) or apf (ours: the policy learns a correction
+    added to the APF's action, in training and evaluation; a fresh policy starts as the APF exactly)."""
     mixed_precision: bool = False
     """bfloat16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``; ours): faster where the CPU has
     AMX/AVX-512 bf16, rollouts and evaluation stay float32."""
@@ -463,6 +466,7 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
     if not ppo.hidden_dims or min(ppo.hidden_dims) < 1:
         raise ConfigError(f"{prefix}.hidden_dims", f"must be a non-empty list of positive sizes, got {ppo.hidden_dims}")
     _choice(f"{prefix}.schedule", ppo.schedule, ("fixed", "adaptive"))
+    _choice(f"{prefix}.residual", ppo.residual, ("none", "apf"))
     _choice(f"{prefix}.activation", ppo.activation, ("relu", "elu", "tanh", "selu", "leaky_relu", "gelu"))
 
 
@@ -508,6 +512,9 @@ def validate(cfg: Config) -> None:
         if cfg.ppo.rnn_hidden_dim > 0 and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "fits a feed-forward actor to single APF steps: set it to 0 "
                               "with ppo.rnn_hidden_dim > 0")
+        if cfg.ppo.residual != "none" and cfg.chain.imitation_steps > 0:
+            raise ConfigError("chain.imitation_steps", "fits an actor to the APF, which a residual policy "
+                              "(ppo.residual=apf) already flies on: set it to 0")
     seed = getattr(cfg, "seed", None)
     if seed is not None and not 0 <= seed < 2**32:  # the training episode stream hashes its low 32 bits
         raise ConfigError("seed", f"must be in [0, 2**32), got {seed}")

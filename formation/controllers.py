@@ -42,11 +42,17 @@ class Hover:
 
 
 class Pilots:
-    """Assignment of UAVs to controllers; UAVs assigned ``None`` take external actions (the learner)."""
+    """Assignment of UAVs to controllers; UAVs assigned ``None`` take external actions (the learner).
 
-    def __init__(self, num_uavs: int, default: Controller | None):
+    With a ``base`` controller (``ppo.residual``) every UAV flies the base's action plus its own: a policy's
+    output, an external action, or nothing where the base itself is assigned (the base is called once per
+    step for all UAVs, so a stateful base such as the APF advances once).
+    """
+
+    def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None):
         self.num_uavs = num_uavs
         self.assignment: list[Controller | None] = [default] * num_uavs
+        self.base = base
 
     def assign(self, uavs: list[int] | int, controller: Controller | None) -> Pilots:
         for uav in [uavs] if isinstance(uavs, int) else uavs:
@@ -69,12 +75,17 @@ class Pilots:
 
     def names(self) -> list[str]:
         """What flies each UAV (``external`` for the learner)."""
-        return ["external" if c is None else c.name for c in self.assignment]
+        names = ["external" if c is None else c.name for c in self.assignment]
+        if self.base is None:
+            return names
+        return [n if c is self.base else f"{n}+{self.base.name}" for n, c in zip(names, self.assignment, strict=True)]
 
     def actions(self, sim: ForestSim, external: torch.Tensor | None = None) -> torch.Tensor:
         """Every UAV's requested velocity, (E, N, 3); ``external`` (E, len(self.external), 3) fills the rest."""
         actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
         for controller in self.controllers():
+            if controller is self.base:
+                continue  # its UAVs fly the base alone, added below
             mask = torch.tensor([c is controller for c in self.assignment], device=sim.device).view(1, -1, 1)
             actions = torch.where(mask, controller.act(sim), actions)
         ext = self.external
@@ -82,9 +93,11 @@ class Pilots:
             if external is None:
                 raise ValueError(f"UAVs {ext} are flown externally but no actions were given")
             actions[:, ext] = external.to(actions.dtype)
-        return actions
+        return actions if self.base is None else actions + self.base.act(sim)
 
     def reset(self, env_ids: torch.Tensor) -> None:
         if len(env_ids):
             for controller in self.controllers():
                 controller.reset(env_ids)
+            if self.base is not None and all(self.base is not c for c in self.controllers()):
+                self.base.reset(env_ids)

@@ -83,6 +83,8 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
         raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {obs_dim}")
     if got_act != action_dim:
         raise PolicyError(f"policy file {path} outputs {got_act} actions, the task takes {action_dim}")
+    if policy.get("base") not in (None, "apf"):
+        raise PolicyError(f"policy file {path} flies on an unknown base controller {policy['base']!r}")
     trained_with = policy.get("num_uavs")
     if num_uavs is not None and trained_with is not None and trained_with != num_uavs:
         raise PolicyError(f"policy file {path} was trained with {trained_with} UAVs, the task has {num_uavs}")

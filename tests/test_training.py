@@ -356,3 +356,87 @@ def test_selection_keeps_the_best_scoring_actor_of_a_stage_and_refines_from_it(t
     record = json.loads((tmp_path / "stages" / "stage02_r1_uav1" / "selection.json").read_text())
     assert record["best"]["iteration"] == 0  # ties: the first (its start) stays
     assert same(load_policy(tmp_path / "policies" / "uav1.pt"), refine[0][1])
+
+
+class _Counting:
+    """A base controller that counts its calls and always asks for the same velocity."""
+
+    name = "counting"
+
+    def __init__(self, velocity: float):
+        self.velocity, self.calls, self.resets = velocity, 0, 0
+
+    def act(self, sim: ForestSim) -> torch.Tensor:
+        self.calls += 1
+        return torch.full((sim.num_envs, sim.num_uavs, 3), self.velocity)
+
+    def reset(self, env_ids: torch.Tensor) -> None:
+        self.resets += 1
+
+
+def test_residual_pilots_add_the_base_once_to_every_uav_and_reset_it():
+    from formation.controllers import Hover
+
+    sim = ForestSim(EnvConfig(num_uavs=3), RewardConfig(), 4)
+    base = _Counting(0.1)
+    pilots = Pilots(3, base, base=base).assign(1, None).assign(2, Hover())
+    external = torch.full((4, 1, 3), 0.05)
+    actions = pilots.actions(sim, external)
+    assert base.calls == 1  # a stateful base (the APF) advances once per step, though it also flies UAV 0
+    torch.testing.assert_close(actions[:, 0], torch.full((4, 3), 0.1))   # the base alone
+    torch.testing.assert_close(actions[:, 1], torch.full((4, 3), 0.15))  # learner + base
+    torch.testing.assert_close(actions[:, 2], torch.full((4, 3), 0.1))   # hover (zero) + base
+    assert pilots.names() == ["counting", "external+counting", "hover+counting"]
+    pilots.reset(torch.tensor([0]))
+    assert base.resets == 1
+    plain = Pilots(3, base).assign(1, None)
+    torch.testing.assert_close(plain.actions(sim, external)[:, 1], torch.full((4, 3), 0.05))
+
+
+def test_zero_residual_policies_fly_the_apfs_episodes_exactly_and_bases_do_not_mix():
+    from formation.chain import make_frozen_pilots, zero_last_layer
+    from formation.evaluate import run_episodes
+    from formation.policies import PolicyError
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 3, 80
+    cfg.eval.episodes, cfg.eval.batch_size, cfg.eval.progress = 6, 6, False
+    torch.manual_seed(0)
+    actor = make_actor(33, True)
+    zero_last_layer(actor)
+    policy = policy_from_actor(actor, "relu") | {"base": "apf"}
+    assert policy_forward(policy, torch.randn(16, 33)).abs().max() == 0
+    apf = run_episodes(cfg, make_frozen_pilots(cfg, {}))
+    residual = run_episodes(cfg, make_frozen_pilots(cfg, {u: policy for u in range(3)}))
+    assert residual == apf
+    without_base = run_episodes(cfg, make_frozen_pilots(cfg, {u: policy_from_actor(actor, "relu") for u in range(3)}))
+    assert without_base != apf  # zero velocity: the same policy without its base hovers
+    with pytest.raises(PolicyError, match="mix residual"):
+        make_frozen_pilots(cfg, {0: policy, 1: policy_from_actor(actor, "relu")})
+
+
+_NO_INFO = {"collect_time": 0.0, "learn_time": 0.0, "action_std": torch.ones(1)}
+
+
+@pytest.mark.parametrize("mode", ["chain", "simultaneous_shared", "simultaneous_independent"])
+def test_a_residual_run_starts_every_policy_as_the_apf_and_records_its_base(mode, tmp_path, monkeypatch):
+    from formation.chain import ChainTrainer, IndependentLearners
+
+    learned = []
+    monkeypatch.setattr(StageRunner, "learn", lambda self, n: learned.append(n))  # keep the initial actors
+    monkeypatch.setattr(IndependentLearners, "iteration", lambda self: learned.append(1) or _NO_INFO)
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, 256, 0
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    obs = torch.randn(32, 33)
+    for residual in ("apf", "none"):
+        cfg.ppo.residual = residual
+        trainer = ChainTrainer(cfg, tmp_path / residual, progress=False)
+        trainer.run()
+        policies = trainer.policies()
+        assert set(policies) == {0, 1} and learned
+        for p in policies.values():
+            assert p.get("base") == (None if residual == "none" else "apf")
+            moves = policy_forward(p, obs).abs().max()
+            assert (moves == 0) if residual == "apf" else (moves > 0)

@@ -35,6 +35,8 @@ init_std: 1.0
 obs_normalization: false
 # GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)
 rnn_hidden_dim: 0
+# base the policy's action is added to: none | apf (paper: none, the policy's action is the velocity)
+residual: none
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
 # parallel envs of the learner, count (ours)
