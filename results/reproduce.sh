@@ -42,9 +42,11 @@ declare -A ARM=(
   [ours_shared]="experiment=ours chain.mode=simultaneous_shared"
   [ours_independent]="experiment=ours chain.mode=simultaneous_independent"
   [ours_shared_gru]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64"
+  [ours_residual]="experiment=ours_residual"
+  [ours_shared_residual]="experiment=ours_residual chain.mode=simultaneous_shared"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
-       simultaneous_independent ours_independent chain_select ours_shared_gru"
+       simultaneous_independent ours_independent chain_select ours_shared_gru ours_residual ours_shared_residual"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"

@@ -87,7 +87,7 @@ def test_too_many_trees_for_the_rejection_rules():
     ("ppo.num_envs=0", "ppo.num_envs"),
     ("ppo.gamma=1.5", "ppo.gamma"),
     ("ppo.hidden_dims=[]", "ppo.hidden_dims"),
-    ("experiment=nonsense", "available: no_heuristic, ours, ours_imitation, ours_warm, paper"),
+    ("experiment=nonsense", "available: no_heuristic, ours, ours_imitation, ours_residual, ours_warm, paper"),
 ])
 def test_training_values_are_checked_too(override, key, capsys):
     with pytest.raises(SystemExit):
