@@ -110,7 +110,8 @@ class Episode:
     leader_target: np.ndarray
     """Virtual leader target, m. Shape: (3,)."""
     controllers: list[str]
-    """What flew each UAV (``apf``, ``policy``, ``hover``, ``external``). Length N."""
+    """What flew each UAV (``apf``, ``policy``, ``hover``, ``external``; ``policy+apf`` and ``external+apf`` for
+    residual policies on the APF). Length N."""
     position: np.ndarray
     """UAV positions, m; row 0 is the start. Shape: (S + 1, N, 3)."""
     velocity: np.ndarray

@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from formation.apf import APF  # noqa: E402
 from formation.chain import STATE_FILE, make_frozen_pilots  # noqa: E402
-from formation.config import Config, ConfigError, EnvConfig, validate_env  # noqa: E402
+from formation.config import APFConfig, Config, ConfigError, EnvConfig, validate_apf, validate_env  # noqa: E402
 from formation.controllers import Hover, Pilots  # noqa: E402
 from formation.evaluate import PilotsFactory, run_episodes  # noqa: E402
 from formation.metrics import json_safe, summarize  # noqa: E402
@@ -63,16 +63,24 @@ def _trained_uavs(run_dir: Path, num_uavs: int) -> list[int]:
 
 
 def run_env(run_dir: Path, cfg: Config, overrides: list[str]) -> Config:
-    """``cfg`` with the run's own env group (the task its policies learned), then the command line's env.* keys."""
-    saved = run_dir / "config.yaml"
-    if not saved.exists():
+    """``cfg`` with the run's own env group (the task its policies learned), then the command line's env.* keys;
+    for residual policies (``ppo.residual=apf``) the run's apf group too (the controller they correct), then the
+    command line's apf.* keys."""
+    path = run_dir / "config.yaml"
+    if not path.exists():
         raise ConfigError("run", f"{run_dir} has no config.yaml: not a training run dir")
-    env = OmegaConf.merge(OmegaConf.structured(EnvConfig), OmegaConf.load(saved).env)
-    mine = [o for o in overrides if o.startswith("env.")]
-    if mine:
-        env = OmegaConf.merge(env, OmegaConf.from_dotlist([o[len("env."):] for o in mine]))
-    cfg.env = OmegaConf.to_object(env)
+    saved = OmegaConf.load(path)
+    groups = [("env", EnvConfig)]
+    if OmegaConf.select(saved, "ppo.residual", default="none") != "none":
+        groups.append(("apf", APFConfig))
+    for name, schema in groups:
+        group = OmegaConf.merge(OmegaConf.structured(schema), saved[name])
+        mine = [o[len(name) + 1:] for o in overrides if o.startswith(f"{name}.")]
+        if mine:
+            group = OmegaConf.merge(group, OmegaConf.from_dotlist(mine))
+        setattr(cfg, name, OmegaConf.to_object(group))
     validate_env(cfg.env)
+    validate_apf(cfg.apf, cfg.env)
     return cfg
 
 

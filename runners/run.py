@@ -39,8 +39,7 @@ def prepare_run_dir(run_dir: Path, cfg: TrainConfig, dcfg: DictConfig) -> None:
         common.fail(f"{run_dir} already holds a run: pass resume=true to continue it or overwrite=true to replace it")
     resolved = OmegaConf.to_container(dcfg, resolve=True)
     if cfg.resume:
-        saved = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
-        diff = sorted(_differences(saved, resolved))
+        diff = sorted(_differences(saved_config(run_dir), resolved))
         if diff:
             common.fail(f"resume=true with a config that differs from the run's in {', '.join(diff[:5])}")
         return
@@ -55,6 +54,17 @@ def prepare_run_dir(run_dir: Path, cfg: TrainConfig, dcfg: DictConfig) -> None:
     meta = {"git_commit": common.git_commit(), "command": sys.argv, "seed": cfg.seed,
             "overrides": list(HydraConfig.get().overrides.task), "torch": torch.__version__, **describe(cfg)}
     write_json(run_dir / "run.json", meta)
+
+
+def saved_config(run_dir: Path) -> dict:
+    """A run's ``config.yaml``; a key added to the schema after the run started takes its default (what the
+    run used), so adding an option does not stop older runs from resuming."""
+    saved = OmegaConf.load(run_dir / "config.yaml")
+    try:
+        saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), saved)
+    except Exception:  # noqa: BLE001 - keys the schema no longer has: compared as saved, they differ
+        pass
+    return OmegaConf.to_container(saved, resolve=True)
 
 
 def _differences(a, b, prefix: str = "") -> list[str]:

@@ -405,6 +405,19 @@ def test_resume_of_a_damaged_or_different_run(damage, trained):
     assert (trained / "train.jsonl").read_text() == before
 
 
+def test_a_run_saved_before_an_option_existed_resumes_with_its_default(trained, tmp_path):
+    from runners.run import _differences, saved_config
+
+    old = OmegaConf.load(trained / "config.yaml")
+    del old.ppo["residual"]  # as written before ppo.residual existed
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(old))
+    assert saved_config(tmp_path)["ppo"]["residual"] == "none"
+    assert _differences(saved_config(tmp_path), saved_config(trained)) == []
+    old.env.obs_trees = 4
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(old))
+    assert _differences(saved_config(tmp_path), saved_config(trained)) == ["env.obs_trees"]
+
+
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_a_policy_that_outputs_nan_or_inf_fails_its_episodes_without_crashing(bad, trained):
     cfg = TrainConfig()

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 from rsl_rl.models import MLPModel, RNNModel
 from tensordict import TensorDict
 
@@ -418,25 +419,69 @@ def test_zero_residual_policies_fly_the_apfs_episodes_exactly_and_bases_do_not_m
 _NO_INFO = {"collect_time": 0.0, "learn_time": 0.0, "action_std": torch.ones(1)}
 
 
+def _bump(actor: torch.nn.Module) -> None:
+    """Stand-in for a PPO update: raise the output layer's bias by 1."""
+    with torch.no_grad():
+        [m for m in actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1].bias.add_(1.0)
+
+
 @pytest.mark.parametrize("mode", ["chain", "simultaneous_shared", "simultaneous_independent"])
-def test_a_residual_run_starts_every_policy_as_the_apf_and_records_its_base(mode, tmp_path, monkeypatch):
+def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_records_its_base(mode, tmp_path,
+                                                                                             monkeypatch):
+    """Updates are replaced by +1 on the output bias: a residual UAV's final policy then outputs exactly the
+    number of updates it had (zeroed at its first stage only, not when a refinement continues it)."""
     from formation.chain import ChainTrainer, IndependentLearners
 
-    learned = []
-    monkeypatch.setattr(StageRunner, "learn", lambda self, n: learned.append(n))  # keep the initial actors
-    monkeypatch.setattr(IndependentLearners, "iteration", lambda self: learned.append(1) or _NO_INFO)
+    bases, updates = [], []
+
+    def learn(self, n):
+        bases.append(self.env.pilots.base)
+        updates.append(-1 if self.env.k > 1 else self.env.learners[0])
+        _bump(self.alg.actor)
+
+    def iteration(self):
+        bases.append(self.venv.pilots.base)
+        updates.append(-2)
+        for runner in self.runners:
+            _bump(runner.alg.actor)
+        return _NO_INFO
+
+    monkeypatch.setattr(StageRunner, "learn", learn)
+    monkeypatch.setattr(IndependentLearners, "iteration", iteration)
     cfg = TrainConfig()
     cfg.env.num_uavs, cfg.env.max_steps = 2, 30
-    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, 256, 0
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 1, 256, 0
     cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
     obs = torch.randn(32, 33)
     for residual in ("apf", "none"):
         cfg.ppo.residual = residual
+        bases.clear(), updates.clear()
         trainer = ChainTrainer(cfg, tmp_path / residual, progress=False)
         trainer.run()
         policies = trainer.policies()
-        assert set(policies) == {0, 1} and learned
-        for p in policies.values():
+        assert set(policies) == {0, 1} and len(updates) >= 4
+        assert all((b is not None) == (residual == "apf") for b in bases)  # the learners fly on the APF
+        for u, p in policies.items():
             assert p.get("base") == (None if residual == "none" else "apf")
-            moves = policy_forward(p, obs).abs().max()
-            assert (moves == 0) if residual == "apf" else (moves > 0)
+            out = policy_forward(p, obs)
+            if residual == "apf":
+                had = sum(1 for x in updates if x in (u, -1, -2))
+                torch.testing.assert_close(out, torch.full_like(out, float(had)), rtol=0, atol=0)
+            else:
+                assert not torch.allclose(out, out[:1].expand_as(out))  # the initial weights still act
+
+
+def test_evaluating_a_residual_run_uses_the_apf_it_was_trained_on(tmp_path):
+    from formation.config import Config
+    from runners.evaluate import run_env
+
+    trained = TrainConfig()
+    trained.apf.escape_steps = trained.apf.escape_steps + 7
+    for residual, expected in (("apf", trained.apf.escape_steps), ("none", APFConfig().escape_steps)):
+        trained.ppo.residual = residual
+        (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(trained)))
+        assert run_env(tmp_path, Config(), []).apf.escape_steps == expected
+    assert run_env(tmp_path, Config(), ["apf.escape_steps=3"]).apf.escape_steps == APFConfig().escape_steps
+    trained.ppo.residual = "apf"
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(trained)))
+    assert run_env(tmp_path, Config(), ["apf.escape_steps=3"]).apf.escape_steps == 3
