@@ -585,10 +585,11 @@ def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, wat
     """One whole simulator step: fly ``actions`` (E, N, 3), book the episodes, restart the finished envs from
     ``layouts`` (env-last, see :class:`LayoutQueue`; None: no automatic reset), observe.
 
-    Takes and returns the env-first layout of ``sim.SimState``: the new state (with the new ``tree_idx``),
-    the observation (E, N, D) and the step's outcome. In between it copies everything to the env-last
-    layout and back; the two graph breaks keep those copies apart from the step, so that compiled code
-    loops over envs innermost (vectorised) instead of following the env-first strides of its inputs.
+    Takes and returns the env-first shapes of ``sim.SimState``: the new state (with the new ``tree_idx``),
+    the observation (E, N, D) and the step's outcome. The state and the outcome come back as env-first views
+    of env-last memory, so the next step's packing (``env_last(x).contiguous()``) copies nothing; an input in
+    another layout (a fresh state) is copied once. The two graph breaks keep that packing apart from the step,
+    so that compiled code loops over envs innermost (vectorised) whatever the strides of its inputs.
     """
     packed = EpisodeState(*(env_last(x).contiguous() for x in st))
     actions = env_last(actions).contiguous()
@@ -596,7 +597,7 @@ def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, wat
     new, obs, outcome = _sim_step_t(packed, actions, env_last(offsets).unsqueeze(-1), watched.unsqueeze(-1), layouts,
                                     slot0, next_episode, prm, op, max_steps)
     torch._dynamo.graph_break()
-    return EpisodeState(*(env_first(x) for x in new)), obs, Outcome(*(env_first(x) for x in outcome))
+    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_last(x) for x in outcome))
 
 
 # ---------------------------------------------------------------------------------------------- reset layouts

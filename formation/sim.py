@@ -25,7 +25,10 @@ PHANTOM = 1.0e4
 
 @dataclass
 class SimState:
-    """Batched state. E envs, N UAVs, T trees (padded to at least the observation's tree slots)."""
+    """Batched state. E envs, N UAVs, T trees (padded to at least the observation's tree slots).
+
+    After the first step every field of more than one axis is an (E, N, ...) view of env-last memory
+    (:func:`kernels.env_last`): index it freely, but ``.view`` needs ``.reshape`` instead."""
 
     pos: torch.Tensor
     """UAV positions, m. Shape: (E, N, 3)."""
@@ -237,13 +240,15 @@ class ForestSim:
         return outcome
 
     def _end_episodes(self, before: kernels.EpisodeState, after: kernels.EpisodeState) -> None:
-        """Store the state after a step: replace the fields a step has always replaced, write the others in
-        place (so references to them stay valid)."""
+        """Store the state after a step: replace the fields of more than one axis (env-last views, see
+        :class:`SimState`), write the per-env ones in place (references to them, such as a VecEnv's
+        ``episode_length_buf``, stay valid)."""
         st = self.state
         st.pos, st.vel, st.leader, st.min_clearance, st.tree_idx = (
             after.pos, after.vel, after.leader, after.min_clearance, after.tree_idx)
-        for name in ("targets", "trees", "leader_target", "step", "episode", "path_cost", "stability_sum",
-                     "term_sums", "finished"):
+        st.targets, st.trees, st.leader_target, st.term_sums = after.targets, after.trees, after.leader_target, \
+            after.term_sums
+        for name in ("step", "episode", "path_cost", "stability_sum", "finished"):
             old, new = getattr(before, name), getattr(after, name)
             if new.untyped_storage().data_ptr() != old.untyped_storage().data_ptr():  # else unchanged: old itself
                 old.copy_(new)
