@@ -564,11 +564,11 @@ def reset_from_layouts(st: EpisodeState, done: torch.Tensor, layouts: Layouts, s
         finished=st.finished & ~done)
 
 
-def _sim_step_t(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, watched: torch.Tensor,
-                layouts: Layouts | None, slot0: torch.Tensor, next_episode: torch.Tensor, prm: StepParams,
-                op: ObsParams, max_steps: int) -> tuple[EpisodeState, torch.Tensor, Outcome]:
+def sim_step_t(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, watched: torch.Tensor,
+               layouts: Layouts | None, slot0: torch.Tensor, next_episode: torch.Tensor, prm: StepParams,
+               op: ObsParams, max_steps: int) -> tuple[EpisodeState, torch.Tensor, Outcome]:
     """:func:`sim_step` on env-last tensors (offsets (3, N, 1), watched (N, 1)); returns env-last tensors but
-    the observation (E, N, D)."""
+    the observation (E, N, D). This is the function the simulator compiles."""
     out = _physics_t(st.pos, actions, st.targets, st.trees, st.tree_idx, st.leader, st.leader_target, offsets, prm)
     new, outcome = end_episodes(st, out, watched, prm.dt, max_steps)
     if layouts is not None:
@@ -581,22 +581,20 @@ def _sim_step_t(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, 
 
 def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, watched: torch.Tensor,
              layouts: Layouts | None, slot0: torch.Tensor, next_episode: torch.Tensor, prm: StepParams,
-             op: ObsParams, max_steps: int) -> tuple[EpisodeState, torch.Tensor, Outcome]:
+             op: ObsParams, max_steps: int, step_t=sim_step_t) -> tuple[EpisodeState, torch.Tensor, Outcome]:
     """One whole simulator step: fly ``actions`` (E, N, 3), book the episodes, restart the finished envs from
     ``layouts`` (env-last, see :class:`LayoutQueue`; None: no automatic reset), observe.
 
     Takes and returns the env-first shapes of ``sim.SimState``: the new state (with the new ``tree_idx``),
-    the observation (E, N, D) and the step's outcome. The state and the outcome come back as env-first views
-    of env-last memory, so the next step's packing (``env_last(x).contiguous()``) copies nothing; an input in
-    another layout (a fresh state) is copied once. The two graph breaks keep that packing apart from the step,
-    so that compiled code loops over envs innermost (vectorised) whatever the strides of its inputs.
+    the observation (E, N, D) and the step's outcome. The work is ``step_t`` (:func:`sim_step_t`, or its
+    compiled version) on env-last tensors, so that compiled code loops over envs innermost (vectorised). The
+    state and the outcome come back as env-first views of env-last memory, so the next step's packing
+    (``env_last(x).contiguous()``) copies nothing; an input in another layout (a fresh state) is copied once.
+    Packing and views are eager: inside a compiled graph each output view would cost more than the view.
     """
     packed = EpisodeState(*(env_last(x).contiguous() for x in st))
-    actions = env_last(actions).contiguous()
-    torch._dynamo.graph_break()
-    new, obs, outcome = _sim_step_t(packed, actions, env_last(offsets).unsqueeze(-1), watched.unsqueeze(-1), layouts,
-                                    slot0, next_episode, prm, op, max_steps)
-    torch._dynamo.graph_break()
+    new, obs, outcome = step_t(packed, env_last(actions).contiguous(), env_last(offsets).unsqueeze(-1),
+                               watched.unsqueeze(-1), layouts, slot0, next_episode, prm, op, max_steps)
     return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_last(x) for x in outcome))
 
 

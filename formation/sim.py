@@ -127,7 +127,7 @@ class ForestSim:
         watched: UAVs whose collision ends the episode, shape (N,) bool; default all (evaluation).
         auto_reset: reset finished envs in place with the next episode index (training); otherwise they
             stay finished until :meth:`reset` (evaluation in fixed batches).
-        compile: ``off``, ``on`` or ``auto`` for the step (:func:`kernels.sim_step`); see :func:`compiled`.
+        compile: ``off``, ``on`` or ``auto`` for the step (:func:`kernels.sim_step_t`); see :func:`compiled`.
     """
 
     def __init__(self, env: EnvConfig, reward: RewardConfig, num_envs: int, device: str | torch.device = "cpu",
@@ -147,7 +147,7 @@ class ForestSim:
         self.obs_dim = 3 + 6 + 3 * env.obs_trees + 6
         self._obs_params = kernels.ObsParams(env.obs_trees, self.select, env.sense_radius, env.normalize_dir)
         # one graph for dynamics + rewards, episode bookkeeping, resets and observation (reset() observes eager)
-        self._step = compiled(kernels.sim_step, compile)
+        self._step_t = compiled(kernels.sim_step_t, compile)
         self._layouts = kernels.LayoutQueue(self.offsets, env, self.num_tree_slots, ahead=max(256, min(num_envs, 1024)),
                                             phantom=PHANTOM)
         self._next_episode = 0
@@ -232,8 +232,9 @@ class ForestSim:
         # kernels.EpisodeState is SimState plus ``finished``, field for field (a NamedTuple the graph can take)
         before = kernels.EpisodeState(**{f.name: getattr(st, f.name) for f in fields(st)}, finished=self.finished)
         scalars = torch.tensor([slot0, self._next_episode], dtype=torch.int64, device=self.device)
-        after, self.obs, outcome = self._step(before, actions, self.offsets, self.watched, layouts, scalars[0],
-                                              scalars[1], self.params, self._obs_params, self.env_cfg.max_steps)
+        after, self.obs, outcome = kernels.sim_step(before, actions, self.offsets, self.watched, layouts, scalars[0],
+                                                    scalars[1], self.params, self._obs_params, self.env_cfg.max_steps,
+                                                    step_t=self._step_t)
         self._end_episodes(before, after)
         if self.auto_reset:
             self._next_episode += int(outcome.done.sum())

@@ -1,4 +1,4 @@
-"""The compiled production step (torch.compile of kernels.sim_step) matches the eager one."""
+"""The compiled production step (torch.compile of kernels.sim_step_t) matches the eager one."""
 
 from __future__ import annotations
 
