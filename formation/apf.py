@@ -51,11 +51,13 @@ class APF:
 
     def act(self, sim: ForestSim) -> torch.Tensor:
         cfg, st = self.cfg, sim.state
-        pos = st.pos
-        to_target = st.targets - pos
+        # the state's fields are views of env-last memory (sim.SimState): reductions over the last axis of a
+        # contiguous copy keep the float results of the env-first layout
+        pos = st.pos.contiguous()
+        to_target = st.targets.contiguous() - pos
         dist = to_target.norm(dim=-1)
         attract = cfg.k_slot * (sim.desired() - pos) + cfg.k_target * to_target / dist.clamp(min=1.0).unsqueeze(-1)
-        radial, gap = self._nearest_trees(sim)
+        radial, gap = self._nearest_trees(sim, pos)
         taper = (dist / cfg.goal_taper).clamp(max=1.0).square() if cfg.goal_taper > 0 else torch.ones_like(dist)
         tree_push = self._tree_repulsion(radial, gap) * taper.unsqueeze(-1)
         uav_push = self._uav_repulsion(pos)
@@ -64,15 +66,16 @@ class APF:
             velocity = self._escape(sim, dist, to_target, velocity, attract, radial, gap, uav_push)
         return self._bound(velocity)
 
-    def _nearest_trees(self, sim: ForestSim) -> tuple[torch.Tensor, torch.Tensor]:
+    def _nearest_trees(self, sim: ForestSim, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Unit horizontal vectors tree axis -> UAV (E, N, K, 2) and surface gaps (E, N, K) of the selected trees.
 
         The gap is the UAV-surface to tree-surface distance: a collision below 0.
         """
         st = sim.state
         e, n, k = st.tree_idx.shape
-        centres = torch.gather(st.trees, 1, st.tree_idx.reshape(e, n * k, 1).expand(-1, -1, 2)).view(e, n, k, 2)
-        vec = st.pos[..., :2].unsqueeze(2) - centres
+        trees, tree_idx = st.trees.contiguous(), st.tree_idx.contiguous()
+        centres = torch.gather(trees, 1, tree_idx.reshape(e, n * k, 1).expand(-1, -1, 2)).view(e, n, k, 2)
+        vec = pos[..., :2].unsqueeze(2) - centres
         norm = vec.norm(dim=-1)
         gap = norm - self.env.tree_radius - self.env.uav_radius
         return vec / norm.clamp(min=1e-6).unsqueeze(-1), gap

@@ -114,9 +114,9 @@ class ForestEnv(gym.Env):
         if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
             guide = heuristic_velocity(sim.state.pos, sim.state.targets, self.heuristic_cfg.lam, self.heuristic_cfg.eps)
             request = request + guide[:, i: i + 1]
-        before = (sim.state.targets[0, i] - sim.state.pos[0, i]).norm()
+        before = (sim.state.targets[0, i].contiguous() - sim.state.pos[0, i].contiguous()).norm()
         result = sim.step(self.pilots.actions(sim, request))
-        after = (sim.state.targets[0, i] - sim.state.pos[0, i]).norm()
+        after = (sim.state.targets[0, i].contiguous() - sim.state.pos[0, i].contiguous()).norm()
         r = self.reward_cfg
         extra = shaping(result.cause[0, i], result.success[0], before, after, r.collision_penalty,
                         r.progress_weight, r.arrival_bonus)

@@ -13,7 +13,7 @@ def heuristic_velocity(pos: torch.Tensor, targets: torch.Tensor, lam: float, eps
     The Frobenius norm runs over all UAVs of an env, so a UAV that lags behind the others gets a
     stronger push; |V_h^i| <= lambda. ``eps`` guards the division when every UAV has arrived.
     """
-    remaining = targets - pos
+    remaining = targets.contiguous() - pos.contiguous()  # the float sums of the env-first layout (sim.SimState)
     frobenius = remaining.square().sum(dim=(-2, -1), keepdim=True).sqrt()
     return lam * remaining / frobenius.clamp(min=eps)
 

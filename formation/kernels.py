@@ -588,14 +588,15 @@ def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, wat
     Takes and returns the env-first shapes of ``sim.SimState``: the new state (with the new ``tree_idx``),
     the observation (E, N, D) and the step's outcome. The work is ``step_t`` (:func:`sim_step_t`, or its
     compiled version) on env-last tensors, so that compiled code loops over envs innermost (vectorised). The
-    state and the outcome come back as env-first views of env-last memory, so the next step's packing
+    state comes back as env-first views of env-last memory, so the next step's packing
     (``env_last(x).contiguous()``) copies nothing; an input in another layout (a fresh state) is copied once.
-    Packing and views are eager: inside a compiled graph each output view would cost more than the view.
+    The outcome comes back env-first and contiguous (its consumers sum reward terms: the same float sums as
+    ever). Packing and views are eager: inside a compiled graph each output view would cost more than the view.
     """
     packed = EpisodeState(*(env_last(x).contiguous() for x in st))
     new, obs, outcome = step_t(packed, env_last(actions).contiguous(), env_last(offsets).unsqueeze(-1),
                                watched.unsqueeze(-1), layouts, slot0, next_episode, prm, op, max_steps)
-    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_last(x) for x in outcome))
+    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_first(x) for x in outcome))
 
 
 # ---------------------------------------------------------------------------------------------- reset layouts

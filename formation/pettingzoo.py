@@ -156,9 +156,10 @@ class ForestParallelEnv(ParallelEnv):
         if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
             request = request + heuristic_velocity(sim.state.pos, sim.state.targets, self.heuristic_cfg.lam,
                                                    self.heuristic_cfg.eps)
-        before = (sim.state.targets[0] - sim.state.pos[0]).norm(dim=-1)
+        before = (sim.state.targets[0].contiguous() - sim.state.pos[0].contiguous()).norm(dim=-1)
         result = sim.step(request)
-        after = (sim.state.targets[0] - sim.state.pos[0]).norm(dim=-1)  # no auto-reset: the state is the step's end
+        # no auto-reset: the state is the step's end
+        after = (sim.state.targets[0].contiguous() - sim.state.pos[0].contiguous()).norm(dim=-1)
         r = self.reward_cfg
         extra = shaping(result.cause[0], result.success[0], before, after, r.collision_penalty, r.progress_weight,
                         r.arrival_bonus)

@@ -217,7 +217,7 @@ class ForestSim:
     # ------------------------------------------------------------------ stepping
     def desired(self) -> torch.Tensor:
         """Formation slots p_des at the current time, (E, N, 3) m."""
-        return self.state.leader.unsqueeze(1) + self.offsets
+        return (self.state.leader.unsqueeze(1) + self.offsets).contiguous()
 
     def step(self, actions: torch.Tensor) -> StepResult:
         """Fly every UAV with ``actions`` (E, N, 3) m/s (clipped here), end and reset finished episodes.
