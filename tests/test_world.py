@@ -166,3 +166,29 @@ def test_every_tensor_lives_on_the_configured_device():
         result = sim.step(torch.zeros(2, 3, 3, device=device))
         tensors = list(sim.state_dict().values()) + [sim.obs, sim.offsets, result.terms, result.done]
         assert all(t.device.type == torch.device(device).type for t in tensors)
+
+
+def test_the_state_stays_env_last_between_steps_and_pilots_get_the_env_first_floats():
+    """After a step the state's fields are views of env-last memory (no copies per step); the APF and the
+    heuristic computed on them equal, bit for bit, the same controllers on contiguous env-first copies."""
+    from types import SimpleNamespace
+
+    from formation.apf import APF
+    from formation.config import APFConfig
+
+    env = EnvConfig()
+    sim = ForestSim(env, RewardConfig(), 64, seed=3)
+    views, copies = (APF(APFConfig(), env, 64, env.num_uavs, sim.device) for _ in range(2))
+    for _ in range(40):
+        st = sim.state
+        flat = SimpleNamespace(**{k: v.contiguous() for k, v in vars(st).items()})
+        twin = SimpleNamespace(state=flat, num_envs=64, num_uavs=env.num_uavs,
+                               desired=lambda f=flat: f.leader.unsqueeze(1) + sim.offsets)
+        a = views.act(sim)
+        assert torch.equal(a, copies.act(twin))
+        assert torch.equal(heuristic_velocity(st.pos, st.targets, 0.3), heuristic_velocity(flat.pos, flat.targets, 0.3))
+        sim.step(a)
+    ptr = sim.state.pos.untyped_storage().data_ptr()
+    assert not sim.state.pos.is_contiguous() and sim.state.pos.permute(2, 1, 0).is_contiguous()
+    sim.step(views.act(sim))
+    assert sim.state.pos.permute(2, 1, 0).is_contiguous() and sim.state.pos.untyped_storage().data_ptr() != ptr
