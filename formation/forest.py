@@ -48,8 +48,9 @@ def sample_targets(keys: torch.Tensor, offsets: torch.Tensor, env: EnvConfig) ->
 
 def _exclusion_ok(candidates: torch.Tensor, anchors: torch.Tensor, min_dist: float) -> torch.Tensor:
     """(E, T) mask: candidate tree axes at least ``min_dist`` (horizontal) from every anchor (E, A, 3)."""
-    diff = candidates.unsqueeze(2) - anchors[:, None, :, :2]
-    return (diff.square().sum(-1) >= min_dist**2).all(-1)
+    dx = candidates[..., 0].unsqueeze(2) - anchors[:, None, :, 0]
+    dy = candidates[..., 1].unsqueeze(2) - anchors[:, None, :, 1]
+    return (dx * dx + dy * dy >= min_dist**2).all(-1)  # the sum of two squares: the same floats as a .sum(-1)
 
 
 def sample_trees(keys: torch.Tensor, anchors: torch.Tensor, env: EnvConfig) -> torch.Tensor:
@@ -65,22 +66,25 @@ def sample_trees(keys: torch.Tensor, anchors: torch.Tensor, env: EnvConfig) -> t
         return trees
     exclusion = env.tree_radius + env.uav_radius + env.tree_clearance_margin
     lower = torch.triu(torch.ones(num_trees, num_trees, dtype=torch.bool, device=keys.device), 1).T
+    active = torch.arange(num_envs, device=keys.device)  # envs with a tree still to place: only they draw again
     for round_index in range(MAX_ROUNDS):
-        u = rng.uniform(keys, 2 * num_trees, _TREE_DRAWS + round_index * 2 * num_trees).view(num_envs, num_trees, 2)
+        own_keys, own_placed, own_trees = keys[active], placed[active], trees[active]
+        u = rng.uniform(own_keys, 2 * num_trees, _TREE_DRAWS + round_index * 2 * num_trees).view(-1, num_trees, 2)
         candidates = torch.stack(
             (env.forest_x[0] + (env.forest_x[1] - env.forest_x[0]) * u[..., 0],
              env.forest_y[0] + (env.forest_y[1] - env.forest_y[0]) * u[..., 1]), dim=-1)
-        candidates = torch.where(placed.unsqueeze(-1), trees, candidates)
-        ok = placed | _exclusion_ok(candidates, anchors, exclusion)
+        candidates = torch.where(own_placed.unsqueeze(-1), own_trees, candidates)
+        ok = own_placed | _exclusion_ok(candidates, anchors[active], exclusion)
         if env.min_tree_gap > 0:
             close = torch.cdist(candidates, candidates) < env.min_tree_gap
             # a pending candidate yields to every placed tree and to every lower-index pending candidate
-            blocking = (placed.unsqueeze(1) | (ok & ~placed).unsqueeze(1) & lower) & close
+            blocking = (own_placed.unsqueeze(1) | (ok & ~own_placed).unsqueeze(1) & lower) & close
             blocking &= ~torch.eye(num_trees, dtype=torch.bool, device=keys.device)
-            ok = placed | (ok & ~blocking.any(-1))
-        trees = torch.where(ok.unsqueeze(-1), candidates, trees)
-        placed = ok
-        if bool(placed.all()):
+            ok = own_placed | (ok & ~blocking.any(-1))
+        trees[active] = torch.where(ok.unsqueeze(-1), candidates, own_trees)
+        placed[active] = ok
+        active = active[~ok.all(-1)]
+        if len(active) == 0:
             return trees
     missing = int((~placed).sum())
     raise ForestError(f"could not place {missing} of {num_envs * num_trees} trees in {MAX_ROUNDS} rounds: "
