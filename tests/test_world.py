@@ -192,3 +192,18 @@ def test_the_state_stays_env_last_between_steps_and_pilots_get_the_env_first_flo
     assert not sim.state.pos.is_contiguous() and sim.state.pos.permute(2, 1, 0).is_contiguous()
     sim.step(views.act(sim))
     assert sim.state.pos.permute(2, 1, 0).is_contiguous() and sim.state.pos.untyped_storage().data_ptr() != ptr
+
+
+def test_the_forests_of_the_reported_evaluation_seed_never_change():
+    """The committed results pair every arm on the forests of eval seed 2: a faster sampler must draw the
+    same ones, to the last bit (figures recorded from the sampler that produced results/)."""
+    env = EnvConfig()
+    offsets = torch.as_tensor(formation_offsets(env.pattern, env.num_uavs, env.spacing), dtype=torch.float32)
+    layout = sample_layout(rng.episode_keys("eval", 2, torch.arange(256)), offsets, env)
+    trees = layout.trees.double()
+    assert float(trees.sum()) == 35557.437519311905
+    assert float((trees * torch.arange(1, 41, dtype=torch.float64).view(1, 40, 1)).sum()) == 733981.3607840538
+    assert layout.trees[7, :3].tolist() == [[1.015857458114624, 0.2649540901184082],
+                                            [3.7054872512817383, -3.1021037101745605],
+                                            [3.50071382522583, 3.840181350708008]]
+    assert layout.targets[7, 4].tolist() == [5.881610870361328, -1.9361627101898193, 1.100000023841858]
