@@ -96,5 +96,9 @@ def sample_layout(keys: torch.Tensor, offsets: torch.Tensor, env: EnvConfig) -> 
     start, target = sample_targets(keys, offsets, env)
     starts = start.unsqueeze(1) + offsets
     targets = target.unsqueeze(1) + offsets
-    trees = sample_trees(keys, torch.cat((starts, targets), dim=1), env)
+    # UAVs stacked in z share one horizontal anchor (the tree check is horizontal): each is checked once
+    xy = offsets[:, :2]
+    first = (xy.unsqueeze(1) == xy.unsqueeze(0)).all(-1).int().argmax(1)  # the first UAV with the same (x, y)
+    columns = torch.nonzero(first == torch.arange(len(xy), device=xy.device)).squeeze(-1)
+    trees = sample_trees(keys, torch.cat((starts[:, columns], targets[:, columns]), dim=1), env)
     return Layout(trees=trees, starts=starts, targets=targets, leader_start=start, leader_target=target)
