@@ -33,12 +33,13 @@ declare -A PROBE=(
   [residual_shared]="experiment=ours chain.mode=simultaneous_shared ppo.residual=apf ppo.init_std=0.1 heuristic=off"
   [residual_arrival_300]="experiment=ours_residual reward.arrival_bonus=300"
   [residual_arrival_1000]="experiment=ours_residual reward.arrival_bonus=1000"
+  [residual_no_step_bonus]="experiment=ours_residual reward.beta=0 reward.velocity_bonus=0 reward.arrival_bonus=100"
 )
 PROBES=${PROBES:-ours entropy_005 entropy_01 arrival_100 entropy_arrival collision_300 obstacle_02_collision_300
                   epochs_10 imitation_alone imitation_std_01 ours_imitation imitation_entropy imitation_no_heuristic
                   ours_no_heuristic imitation_bf16 ours_gru residual residual_no_heuristic
                   residual_std_01 residual_std_01_no_heuristic residual_std_005_no_heuristic residual_shared
-                  residual_arrival_300 residual_arrival_1000}
+                  residual_arrival_300 residual_arrival_1000 residual_no_step_bonus}
 for name in $PROBES; do
   for seed in $SEEDS; do
     dir="$OUT/$name/seed$seed"
