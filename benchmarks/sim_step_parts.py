@@ -18,6 +18,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.sim_throughput import _actions  # noqa: E402
 from formation import kernels  # noqa: E402
 from formation.config import EnvConfig, RewardConfig  # noqa: E402
 from formation.sim import ForestSim  # noqa: E402
@@ -31,8 +32,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     sim = ForestSim(EnvConfig(), RewardConfig(), args.envs, compile="on")
-    gen = torch.Generator().manual_seed(0)
-    acts = [torch.rand(args.envs, sim.num_uavs, 3, generator=gen) - 0.5 for _ in range(8)]
+    acts = _actions(args.envs, sim.num_uavs)
     sampling = [0.0]
     sample = kernels.LayoutQueue._sample
 

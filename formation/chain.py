@@ -213,7 +213,9 @@ class ChainTrainer:
         self.iterations = max(1, math.ceil(cfg.chain.steps_per_stage / (samples_per_step * cfg.ppo.num_steps_per_env)))
         self.samples_per_iteration = samples_per_step * cfg.ppo.num_steps_per_env
         self._demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None
-        self.policy_extras = {"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if cfg.ppo.residual == "apf" else {})
+        self.residual = cfg.ppo.residual == "apf"
+        """Policies learn a correction to the APF's action (``ppo.residual=apf``)."""
+        self.policy_extras = {"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if self.residual else {})
         """What every policy file of this run records besides its weights."""
 
     # ------------------------------------------------------------------ state
@@ -253,7 +255,7 @@ class ChainTrainer:
         cfg = self.cfg
         n = cfg.env.num_uavs
         apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device)
-        pilots = Pilots(n, apf, base=apf if cfg.ppo.residual == "apf" else None)
+        pilots = Pilots(n, apf, base=apf if self.residual else None)
         frozen = {u: p for u, p in self.policies().items() if u not in learners}
         if frozen and cfg.chain.mode == "chain":
             pilots.assign(sorted(frozen), FrozenPolicies(frozen, self.device))
@@ -304,7 +306,7 @@ class ChainTrainer:
             bar.update(done_before)
         elif previous is not None:
             _load_checkpoint(runner, previous, load_cfg={"actor": True, "critic": True, "optimizer": True})
-        if checkpoint is None and previous is None and cfg.ppo.residual != "none":
+        if checkpoint is None and previous is None and self.residual:
             zero_last_layer(runner.alg.actor)
         warmup_until = 0
         if previous is None and stage.uav >= 0 and self.cfg.chain.imitation_steps > 0:
@@ -396,7 +398,7 @@ class ChainTrainer:
         stage_dir = self.run_dir / "stages" / stage.name
         stage_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
-        base = APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device) if cfg.ppo.residual == "apf" else None
+        base = APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device) if self.residual else None
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, Pilots(n, None, base=base), cfg.ppo.num_envs,
                              device=self.device, seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
         group = IndependentLearners(venv, cfg.ppo, self.device)
@@ -405,7 +407,7 @@ class ChainTrainer:
         except Exception as err:  # noqa: BLE001 - truncated or foreign checkpoints raise many types
             raise RunError(f"a checkpoint of {stage_dir} or the stage before it is unreadable or does not fit "
                            f"this run ({type(err).__name__})") from err
-        if done_before == 0 and self._previous_dir(stage) is None and cfg.ppo.residual != "none":
+        if done_before == 0 and self._previous_dir(stage) is None and self.residual:
             for runner in group.runners:
                 zero_last_layer(runner.alg.actor)
         self._trim_log(stage, done_before)

@@ -97,7 +97,8 @@ class Pilots:
 
     def reset(self, env_ids: torch.Tensor) -> None:
         if len(env_ids):
-            for controller in self.controllers():
+            controllers = self.controllers()
+            if self.base is not None and all(self.base is not c for c in controllers):
+                controllers.append(self.base)
+            for controller in controllers:
                 controller.reset(env_ids)
-            if self.base is not None and all(self.base is not c for c in self.controllers()):
-                self.base.reset(env_ids)

@@ -107,7 +107,7 @@ class LearnerVecEnv(VecEnv):
         t0 = time.perf_counter()
         full = self.pilots.actions(sim, request)
         t1 = time.perf_counter()
-        start, targets = st.pos[:, self._idx].contiguous(), st.targets[:, self._idx].contiguous()  # copies
+        start, targets = st.pos.index_select(1, self._idx), st.targets.index_select(1, self._idx)  # contiguous copies
         if self.recorder is not None:
             self.recorder.before_step(sim)
         result = sim.step(full)

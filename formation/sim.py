@@ -28,7 +28,9 @@ class SimState:
     """Batched state. E envs, N UAVs, T trees (padded to at least the observation's tree slots).
 
     After the first step every field of more than one axis is an (E, N, ...) view of env-last memory
-    (:func:`kernels.env_last`): index it freely, but ``.view`` needs ``.reshape`` instead."""
+    (:func:`kernels.env_last`): index it freely, but ``.view`` needs ``.reshape`` instead, and a reduction over
+    the last axis gives the float results of the env-first layout only on a ``.contiguous()`` copy (what the
+    APF, the heuristic and the reward shaping take)."""
 
     pos: torch.Tensor
     """UAV positions, m. Shape: (E, N, 3)."""
