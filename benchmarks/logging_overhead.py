@@ -1,9 +1,10 @@
 """What the rollout logs cost: the same APF evaluation with and without rollouts.mcap and rollouts.rrd.
 
-    python benchmarks/logging_overhead.py                  # 1000 episodes, 2 repeats each, in one process
+    python benchmarks/logging_overhead.py                  # 1000 episodes, 3 repeats each, in one process
     python benchmarks/logging_overhead.py --episodes 200 --repeats 1
 
-Prints the wall time of each variant (median of the repeats; the first, unlogged run also warms up torch),
+Prints the wall time of each variant (median of the repeats, unlogged and logged runs alternating; a warm-up run
+comes first; the first logged run also imports mcap and rerun, about 0.7 s),
 the overhead of logging in percent, and the size of both files. The target (issue): logging adds at most
 50% to the evaluation's wall time, and the two files stay under about 100 MB for 1000 episodes.
 """
@@ -41,7 +42,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=1000)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = parser.parse_args()
     if args.threads:
@@ -70,7 +71,9 @@ def main() -> None:
     print(f"  without logs  {a:7.2f} s   (runs: {', '.join(f'{t:.2f}' for t in plain)})")
     print(f"  with logs     {b:7.2f} s   (runs: {', '.join(f'{t:.2f}' for t in logged)}; "
           f"writing at batch ends {statistics.median(writing):.2f} s)")
-    print(f"  overhead      {100 * (b - a) / a:7.1f} %   (target: at most 50 %)")
+    paired = [100 * (lg - pl) / pl for pl, lg in zip(plain, logged, strict=True)]
+    print(f"  overhead      {100 * (b - a) / a:7.1f} %   (target: at most 50 %; each repeat against the unlogged run "
+          f"just before it: {', '.join(f'{p:.0f}' for p in paired)} %)")
     print(f"  rollouts.mcap {sizes[MCAP_NAME]:7.1f} MB")
     print(f"  rollouts.rrd  {sizes[RRD_NAME]:7.1f} MB")
     print(f"  together      {sum(sizes.values()):7.1f} MB   (target: about 100 MB for 1000 episodes)")

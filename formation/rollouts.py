@@ -12,17 +12,18 @@ The field-by-field contract of both files is ``docs/rollout-format.md``. Pieces:
 
 Speed: an evaluation of 1000 episodes writes about 275 k steps. The ``/uav/state`` and per-step ``/scene``
 JSON messages are rendered in bulk with numpy: every number gets a fixed-width field padded with spaces
-(valid JSON whitespace), so all messages of a kind share one byte template whose holes are filled at once.
-Messages holding a value that does not fit its field (or a NaN) fall back to :func:`json.dumps`.
+(valid JSON whitespace), so all messages of a kind share one byte template whose holes are filled at once, and
+the MCAP record headers are written into the same arrays. Messages holding a value that does not fit its field
+(or a NaN) fall back to :func:`json.dumps`. Chunks are compressed in a worker thread (zstd releases the GIL).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import struct
 import sys
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -179,25 +180,52 @@ _TABLES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 def _fixed_float(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
     """Numbers as fixed-width ASCII: ``values`` (M, K) -> bytes (M, K * (5 + decimals)), each number its sign
     and integer part right-aligned in 4 characters, the point, its decimals; and the rows (M,) bool where some
-    value is not finite or not below 1000 in magnitude (those messages are rendered otherwise)."""
-    if decimals not in _TABLES:
-        ints, fracs = _tables(decimals)
-        _TABLES[decimals] = (ints.copy().view("<u4").ravel(), fracs)
-    ints, fracs = _TABLES[decimals]
+    value is not finite or not below 1000 in magnitude (those messages are rendered otherwise).
+
+    With 2 or 3 decimals every number is one lookup in a table of all the values the width holds (2 M rows of 8
+    bytes for 3 decimals, read as one uint64 each); with more, the integer part and the decimals are looked up
+    apart."""
     scale = 10**decimals
     q = np.rint(np.asarray(values, np.float64) * scale)
     fits = np.abs(q) < 10**_INT_DIGITS * scale  # False for NaN and infinities too
     bad = ~fits.all(axis=1)
     if bad.any():
         q = np.where(fits, q, 0.0)
+    m, k = q.shape
+    width = _INT_DIGITS + 2 + decimals
+    if decimals <= 3:
+        table = _full_table(decimals)
+        words = table[(q + 10**_INT_DIGITS * scale).astype(np.int64)].view(np.uint8).reshape(m, k, 8)
+        return (words.reshape(m, -1) if width == 8 else words[..., :width].reshape(m, -1)), bad
+    if decimals not in _TABLES:
+        ints, fracs = _tables(decimals)
+        _TABLES[decimals] = (ints.copy().view("<u4").ravel(), fracs)
+    ints, fracs = _TABLES[decimals]
     qi = q.astype(np.int64)
     ip, fr = np.divmod(np.abs(qi), scale)
     ip += (qi < 0) * 10**_INT_DIGITS
-    m, k = qi.shape
-    out = np.empty((m, k, _INT_DIGITS + 2 + decimals), np.uint8)
+    out = np.empty((m, k, width), np.uint8)
     out[..., : _INT_DIGITS + 1] = ints[ip][..., None].view(np.uint8)
     out[..., _INT_DIGITS + 1:] = fracs[fr]
     return out.reshape(m, -1), bad
+
+
+_FULL: dict[int, np.ndarray] = {}
+
+
+def _full_table(decimals: int) -> np.ndarray:
+    """Every fixed-width number of ``decimals`` (at most 3) decimals, -999.999 .. 999.999 for 3, as 8 bytes
+    (padded with spaces after the number where it is shorter) read as one uint64: (2 * 1000 * 10**decimals,)."""
+    if decimals not in _FULL:
+        ints, fracs = _tables(decimals)
+        limit = 10**_INT_DIGITS * 10**decimals
+        q = np.arange(-limit, limit, dtype=np.int64)  # row 0 (-1000.000) is never looked up
+        ip, fr = np.divmod(np.minimum(np.abs(q), limit - 1), 10**decimals)
+        rows = np.full((len(q), 8), _SPACE, np.uint8)
+        rows[:, : _INT_DIGITS + 1] = ints[ip + (q < 0) * 10**_INT_DIGITS]
+        rows[:, _INT_DIGITS + 1: _INT_DIGITS + 2 + decimals] = fracs[fr]
+        _FULL[decimals] = rows.view("<u8").ravel()
+    return _FULL[decimals]
 
 
 def _fixed_int(values: np.ndarray, digits: int) -> np.ndarray:
@@ -247,17 +275,17 @@ class _Template:
         if at != len(starts):
             raise ValueError("template has holes outside its blocks")
 
-    def fill(self, pieces: list[np.ndarray]) -> list[bytes]:
-        """``pieces[b]`` (M, outer * inner * width) uint8 for block b -> M messages."""
+    def fill(self, pieces: list[np.ndarray], head: int = 0) -> np.ndarray:
+        """``pieces[b]`` (M, outer * inner * width) uint8 for block b -> M messages, (M, head + size) uint8; the
+        first ``head`` columns are left for the caller (an MCAP record header)."""
         m, size = len(pieces[0]), len(self.bytes)
-        out = np.empty((m, size), np.uint8)
-        out[:] = self.bytes
+        out = np.empty((m, head + size), np.uint8)
+        out[:, head:] = self.bytes
         for (base, outer, inner, width, so, si), piece in zip(self.blocks, pieces, strict=True):
-            view = np.lib.stride_tricks.as_strided(out[:, base:], shape=(m, outer, inner, width),
-                                                   strides=(size, so, si, 1))
+            view = np.lib.stride_tricks.as_strided(out[:, head + base:], shape=(m, outer, inner, width),
+                                                   strides=(head + size, so, si, 1))
             view[...] = piece.reshape(m, outer, inner, width)
-        buf = out.tobytes()
-        return [buf[i * size:(i + 1) * size] for i in range(m)]
+        return out
 
 
 def _h(width: int) -> str:
@@ -269,9 +297,9 @@ def _vecs(count: int, dim: int, number: str) -> str:
     return "[" + ",".join([inner] * count) + "]"
 
 
-# decimals of the numbers of /uav/state: positions and velocities to 1 mm (/s), rewards to 1e-4, time to 1 ms;
+# decimals of the numbers of /uav/state: positions and velocities to 1 mm (/s), rewards to 1e-3, time to 1 ms;
 # the spheres of the per-step /scene (display only) to 1 cm
-_POS, _VEL, _REW, _TIME, _SCENE_POS = 3, 3, 4, 3, 2
+_POS, _VEL, _REW, _TIME, _SCENE_POS = 3, 3, 3, 3, 2
 _EP_DIGITS, _STEP_DIGITS, _NS_DIGITS = 9, 6, 9
 
 
@@ -389,15 +417,27 @@ SCENE_SCHEMA = _schema("foxglove.SceneUpdate", {
 ZSTD_LEVEL = 1
 """zstd level of the MCAP chunks (1 compresses these fixed-width messages better than 3, and faster)."""
 CHUNK_BYTES = 4 << 20
-"""Uncompressed size of an MCAP chunk, bytes (larger chunks compress a little better)."""
-_MESSAGE_HEADER = struct.Struct("<BQHIQQ")
-"""An MCAP message record's opcode, length, channel id, sequence, log time and publish time."""
+"""Uncompressed size of an MCAP chunk, bytes, reached at an episode's end (larger chunks compress a little
+better)."""
+_HEADER = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
+                    ("log_time", "<u8"), ("publish_time", "<u8")])
+"""An MCAP message record's header (31 bytes, packed): opcode, record length, channel id, sequence, times."""
+_MESSAGE_OPCODE = 5
+
+
+def _headers(out: np.ndarray, channel: int, sequence: np.ndarray, ns: np.ndarray) -> None:
+    """Write the record headers of M messages of one channel into ``out[:, :31]`` (out: (M, 31 + size) uint8,
+    the message bytes after the header)."""
+    head = np.empty(len(out), _HEADER)
+    head["opcode"], head["length"], head["channel"] = _MESSAGE_OPCODE, out.shape[1] - 9, channel
+    head["sequence"], head["log_time"], head["publish_time"] = sequence, ns, ns
+    out[:, : _HEADER.itemsize] = head.view(np.uint8).reshape(len(out), _HEADER.itemsize)
 
 
 class _BulkIndex:
     """An MCAP MessageIndex record whose entries are written as one numpy buffer."""
 
-    def __init__(self, channel_id: int, records: list[tuple[int, int]]):
+    def __init__(self, channel_id: int, records: np.ndarray):
         self.channel_id, self.records = channel_id, records
 
     def write(self, stream) -> None:
@@ -406,15 +446,41 @@ class _BulkIndex:
         stream.start_record(Opcode.MESSAGE_INDEX)
         stream.write2(self.channel_id)
         stream.write4(len(self.records) * 16)
-        stream.write(np.asarray(self.records, dtype="<u8").tobytes())
+        stream.write(np.ascontiguousarray(self.records, dtype="<u8").tobytes())
         stream.finish_record()
+
+
+class _Stream:
+    """The pending records of one run of chunks: parts of whole records (uint8 arrays) with, per record, its
+    channel, log time and length. Each topic of many messages has its own stream, so that a chunk holds messages
+    of one kind: zstd finds more in a chunk of /uav/state alone than in one that alternates it with /scene."""
+
+    def __init__(self):
+        self.parts: list[np.ndarray] = []
+        self.channel: list[np.ndarray] = []
+        self.ns: list[np.ndarray] = []
+        self.length: list[np.ndarray] = []
+        self.bytes = 0
+
+    def add(self, records: np.ndarray, channel: int, ns: np.ndarray) -> None:
+        """M records of one channel and one length, (M, L) uint8, at log times ``ns`` (M,)."""
+        if not len(records):
+            return
+        self.parts.append(records.reshape(-1))
+        self.channel.append(np.full(len(records), channel, np.uint16))
+        self.ns.append(np.asarray(ns, np.uint64))
+        self.length.append(np.full(len(records), records.shape[1], np.int64))
+        self.bytes += records.size
 
 
 class McapWriter:
     """Writes episodes to one MCAP file (zstd chunks, JSON messages with JSON schemas).
 
     Log times: episode k's step t is at ``t0_k + t * dt``, where ``t0_k`` follows the end of the previous
-    episode written by ``EPISODE_GAP_S``, so the episodes play one after the other in Foxglove.
+    episode written by ``EPISODE_GAP_S``, so the episodes play one after the other in Foxglove. Chunks hold one
+    of three streams each (``/uav/state``; ``/scene``; ``/episode/start`` with ``/episode/end``), so chunks of
+    different streams overlap in time; indexed readers (Foxglove, ``iter_messages(log_time_order=True)``) merge
+    them by log time.
     """
 
     def __init__(self, path: Path, world: World, metadata: dict[str, str] | None = None):
@@ -435,72 +501,90 @@ class McapWriter:
         if metadata:
             self._writer.add_metadata("run", metadata)
         self._dt_ns = round(world.dt * 1e9)
-        self._pending: list[tuple[int, int, bytes]] = []
+        self._streams = {"/uav/state": _Stream(), "/scene": _Stream(), "/episode/start": _Stream()}
+        self._stream_of = {"/uav/state": "/uav/state", "/scene": "/scene", "/episode/start": "/episode/start",
+                           "/episode/end": "/episode/start"}
         self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
-        self._pending_bytes = 0
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunks")
+        self._closed: list = []
         self._clock = 0
-        self._seq = 0
+        self._seq = dict.fromkeys(self._channels.values(), 0)
         self._templates: dict[int, tuple[_Template, _Template]] = {}
         self.episodes: list[int] = []
 
-    def _add(self, topic: str, ns: int, data: bytes) -> None:
-        self._pending.append((self._channels[topic], ns, data))
-        self._pending_bytes += len(data) + 31
-        if self._pending_bytes >= CHUNK_BYTES:
-            self._flush_chunk()
+    def _sequence(self, channel: int, count: int) -> np.ndarray:
+        """The next ``count`` sequence numbers of a channel (each channel counts its messages from 0)."""
+        first = self._seq[channel]
+        self._seq[channel] = first + count
+        return np.arange(first, first + count, dtype=np.uint32)
 
-    def _flush_chunk(self) -> None:
-        """Write the pending messages as one zstd chunk with its message indexes.
+    def _one(self, topic: str, ns: int, data: bytes) -> None:
+        """One message rendered by json.dumps."""
+        channel = self._channels[topic]
+        out = np.empty((1, _HEADER.itemsize + len(data)), np.uint8)
+        out[0, _HEADER.itemsize:] = np.frombuffer(data, np.uint8)
+        _headers(out, channel, self._sequence(channel, 1), np.array([ns]))
+        self._streams[self._stream_of[topic]].add(out, channel, np.array([ns]))
 
-        ``Writer.add_message`` costs about 8 us a message in Python (records written field by field). Here the
-        message records are packed with one ``struct`` call each, the message indexes as numpy bytes, and the
-        chunk is compressed at zstd level 1 (smaller and faster than the Writer's level 3 on these messages).
-        The chunk, its indexes and the statistics go through the Writer's private record builder, stream and
-        summary lists (mcap 1.6.x, pinned in pyproject.toml), so ``finish()`` writes a normal summary; the
-        tests read every file back with CRC checks.
+    def _rows(self, topic: str, records: np.ndarray, ns: np.ndarray) -> None:
+        """Messages of one topic rendered from a template, (M, 31 + size) uint8 with room for the header."""
+        channel = self._channels[topic]
+        _headers(records, channel, self._sequence(channel, len(records)), ns)
+        self._streams[topic].add(records, channel, ns)
+
+    def _flush(self, name: str, at_least: int = 0) -> None:
+        """Close a stream's pending records into one chunk, if they hold at least ``at_least`` bytes.
+
+        The records and their message indexes were built as numpy bytes. The chunk is compressed (zstd level 1:
+        smaller and faster than the Writer's level 3 on these messages) and checksummed in a worker thread,
+        which releases the GIL, so that it overlaps with rendering the next episodes; chunks are written to the
+        file in the order they were closed (:meth:`_write_chunks`).
         """
-        if not self._pending:
+        pending = self._streams[name]
+        if not pending.parts or pending.bytes < at_least:
             return
+        raw = b"".join(pending.parts)
+        channel, ns, length = (np.concatenate(x) for x in (pending.channel, pending.ns, pending.length))
+        offset = (np.cumsum(length) - length).astype(np.uint64)
+        job = self._pool.submit(lambda raw=raw: (self._zstd.compress(raw), zlib.crc32(raw)))
+        self._closed.append((job, len(raw), channel, ns, offset))
+        self._streams[name] = _Stream()
+        self._write_chunks(wait=False)
+
+    def _write_chunks(self, wait: bool) -> None:
+        """Write the closed chunks whose compression finished (all of them with ``wait``), in order, with their
+        message indexes; the chunk, its indexes and the statistics go through the Writer's private record
+        builder, stream and summary lists (mcap 1.6.x, pinned in pyproject.toml), so ``finish()`` writes a
+        normal summary. The tests read every file back with CRC checks."""
         from mcap.records import Chunk, ChunkIndex
 
         w = self._writer
         stats, builder, stream = w._Writer__statistics, w._Writer__record_builder, w._Writer__stream
-        parts, index, offset = [], {}, 0
-        pack, seq = _MESSAGE_HEADER.pack, self._seq
-        for channel, ns, data in self._pending:
-            parts.append(pack(5, 22 + len(data), channel, seq, ns, ns))
-            parts.append(data)
-            index.setdefault(channel, []).append((ns, offset))
-            offset += 31 + len(data)
-            seq += 1
-        raw = b"".join(parts)
-        packed = self._zstd.compress(raw)
-        times = [ns for _, ns, _ in self._pending]
-        first, last = min(times), max(times)
-        chunk = Chunk(compression="zstd", data=packed, message_start_time=first, message_end_time=last,
-                      uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw))
-        w._Writer__flush()
-        start = stream.tell()
-        chunk.write(builder)
-        length = builder.count
-        entry = ChunkIndex(message_start_time=first, message_end_time=last, chunk_start_offset=start,
-                           chunk_length=length, message_index_offsets={}, message_index_length=0, compression="zstd",
-                           compressed_size=len(packed), uncompressed_size=len(raw))
-        for channel, entries in index.items():
-            entry.message_index_offsets[channel] = start + builder.count
-            _BulkIndex(channel, entries).write(builder)
-            stats.channel_message_counts[channel] += len(entries)
-        entry.message_index_length = builder.count - length
-        w._Writer__flush()
-        w._Writer__chunk_indices.append(entry)
-        if stats.message_count == 0:
-            stats.message_start_time = first
-        stats.message_start_time = min(stats.message_start_time, first)
-        stats.message_end_time = max(stats.message_end_time, last)
-        stats.message_count += len(self._pending)
-        stats.chunk_count += 1
-        self._seq = seq
-        self._pending, self._pending_bytes = [], 0
+        while self._closed and (wait or self._closed[0][0].done()):
+            job, size, channel, ns, offset = self._closed.pop(0)
+            packed, crc = job.result()
+            first, last = int(ns.min()), int(ns.max())
+            chunk = Chunk(compression="zstd", data=packed, message_start_time=first, message_end_time=last,
+                          uncompressed_crc=crc, uncompressed_size=size)
+            w._Writer__flush()
+            start = stream.tell()
+            chunk.write(builder)
+            length = builder.count
+            entry = ChunkIndex(message_start_time=first, message_end_time=last, chunk_start_offset=start,
+                               chunk_length=length, message_index_offsets={}, message_index_length=0,
+                               compression="zstd", compressed_size=len(packed), uncompressed_size=size)
+            for c in np.unique(channel).tolist():
+                mine = channel == c
+                entry.message_index_offsets[c] = start + builder.count
+                _BulkIndex(c, np.stack([ns[mine], offset[mine]], axis=1)).write(builder)
+                stats.channel_message_counts[c] += int(mine.sum())
+            entry.message_index_length = builder.count - length
+            w._Writer__flush()
+            w._Writer__chunk_indices.append(entry)
+            stats.message_start_time = first if stats.message_count == 0 else min(stats.message_start_time, first)
+            stats.message_end_time = max(stats.message_end_time, last)
+            stats.message_count += len(ns)
+            stats.chunk_count += 1
 
     def write(self, episodes: list[Episode]) -> None:
         """Append episodes (in the given order) to the file."""
@@ -516,27 +600,39 @@ class McapWriter:
         for ep in episodes:
             t0.append(self._clock)
             self._clock += (ep.steps + 1) * self._dt_ns + round(EPISODE_GAP_S * 1e9)
-        states, scenes = self._render_steps(episodes, t0, state_t, scene_t)
+        states, scenes, ns, bad = self._render_steps(episodes, t0, state_t, scene_t)
         at = 0
         for ep, start in zip(episodes, t0, strict=True):
-            self._add("/episode/start", start, json.dumps(self._start_message(ep)).encode())
-            self._add("/scene", start, json.dumps(self._static_scene(ep, start)).encode())
-            self._add("/uav/state", start, json.dumps(_state_dict(ep, 0, self.world.dt)).encode())
-            for t in range(1, ep.steps + 1):
-                ns = start + t * self._dt_ns
-                self._add("/uav/state", ns, states[at])
-                self._add("/scene", ns, scenes[at])
-                at += 1
-            self._add("/episode/end", start + ep.steps * self._dt_ns, json.dumps(_end_message(ep)).encode())
+            self._one("/episode/start", start, json.dumps(self._start_message(ep)).encode())
+            self._one("/scene", start, self._static_scene(ep, start).encode())
+            self._one("/uav/state", start, json.dumps(_state_dict(ep, 0, self.world.dt)).encode())
+            # steps 1 .. S from the templates, in runs between the rare messages that did not fit them
+            cut = [at, *(at + t - 1 for t in bad.get(ep.episode, ())), at + ep.steps]
+            for i, (a, b) in enumerate(zip(cut[:-1], cut[1:], strict=True)):
+                first = a if i == 0 else a + 1
+                self._rows("/uav/state", states[first:b], ns[first:b])
+                self._rows("/scene", scenes[first:b], ns[first:b])
+                if b < at + ep.steps:
+                    t, when = b - at + 1, int(ns[b])
+                    self._one("/uav/state", when, json.dumps(_state_dict(ep, t, self.world.dt)).encode())
+                    self._one("/scene", when, json.dumps(self._uav_scene(ep, t, when)).encode())
+            at += ep.steps
+            self._one("/episode/end", start + ep.steps * self._dt_ns, json.dumps(_end_message(ep)).encode())
             self.episodes.append(ep.episode)
+            for name in self._streams:
+                self._flush(name, at_least=CHUNK_BYTES)
 
     def _render_steps(self, episodes: list[Episode], t0: list[int], state_t: _Template, scene_t: _Template
-                      ) -> tuple[list[bytes], list[bytes]]:
-        """The /uav/state and /scene messages of steps 1 .. S of every episode, in order."""
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[int, list[int]]]:
+        """The /uav/state and /scene records of steps 1 .. S of every episode, in order, each (M, 31 + size)
+        uint8 with room for the record header; their log times (M,); and per episode the steps whose values do
+        not fit the fixed widths (those rows are rendered by :func:`json.dumps` instead)."""
         counts = [ep.steps for ep in episodes]
-        if sum(counts) == 0:
-            return [], []
         m = sum(counts)
+        head = _HEADER.itemsize
+        if m == 0:
+            return (np.empty((0, head + len(state_t.bytes)), np.uint8),
+                    np.empty((0, head + len(scene_t.bytes)), np.uint8), np.empty(0, np.int64), {})
         ep_idx = np.repeat(np.array([ep.episode for ep in episodes], np.int64), counts)
         step = np.concatenate([np.arange(1, c + 1) for c in counts])
         start = np.repeat(np.array(t0, np.int64), counts)
@@ -553,21 +649,16 @@ class McapWriter:
         f_terms, b6 = _fixed_float(terms.reshape(m, -1), _REW)
         states = state_t.fill([_fixed_int(ep_idx[:, None], _EP_DIGITS), _fixed_int(step[:, None], _STEP_DIGITS),
                                f_time, f_pos, f_vel, f_des, f_rew, f_terms,
-                               _BOOL[(cause != 0).astype(np.int64)].reshape(m, -1), _CAUSE[cause].reshape(m, -1)])
+                               _BOOL[(cause != 0).astype(np.int64)].reshape(m, -1), _CAUSE[cause].reshape(m, -1)],
+                              head)
         ns = start + step * self._dt_ns
         f_spos, b7 = _fixed_float(pos, _SCENE_POS)
         scenes = scene_t.fill([_fixed_int((ns // 1_000_000_000)[:, None], _NS_DIGITS + 1),
-                               _fixed_int((ns % 1_000_000_000)[:, None], _NS_DIGITS), f_spos])
-        bad = np.flatnonzero(b0 | b1 | b2 | b3 | b5 | b6 | b7 | (ep_idx >= 10**_EP_DIGITS))
-        if len(bad):
-            first = np.cumsum([0] + counts[:-1])
-            which = np.searchsorted(first, bad, side="right") - 1
-            for i, e in zip(bad.tolist(), which.tolist(), strict=True):
-                ep = episodes[e]
-                t = int(step[i])
-                states[i] = json.dumps(_state_dict(ep, t, self.world.dt)).encode()
-                scenes[i] = json.dumps(self._uav_scene(ep, t, int(ns[i]))).encode()
-        return states, scenes
+                               _fixed_int((ns % 1_000_000_000)[:, None], _NS_DIGITS), f_spos], head)
+        bad: dict[int, list[int]] = {}
+        for i in np.flatnonzero(b0 | b1 | b2 | b3 | b5 | b6 | b7 | (ep_idx >= 10**_EP_DIGITS)).tolist():
+            bad.setdefault(int(ep_idx[i]), []).append(int(step[i]))
+        return states, scenes, ns, bad
 
     def _start_message(self, ep: Episode) -> dict:
         w = self.world
@@ -579,20 +670,24 @@ class McapWriter:
                 "leader_speed": w.leader_speed, "action_limit": [w.max_speed] * 3, "action_limit_kind": w.action_limit,
                 "controllers": list(ep.controllers)}
 
-    def _static_scene(self, ep: Episode, ns: int) -> dict:
-        """Episode start: delete every entity of the previous episode, then draw trees and targets."""
+    def _static_scene(self, ep: Episode, ns: int) -> str:
+        """Episode start: delete every entity of the previous episode, then draw trees and targets (JSON text;
+        the T trees are formatted from one template, which is several times faster than json.dumps of dicts)."""
         w, stamp = self.world, _stamp(ns)
         h, d = w.tree_height, 2 * w.tree_radius
-        trees = [{"pose": _pose_dict(x, y, h / 2), "size": {"x": d, "y": d, "z": h}, "bottom_scale": 1, "top_scale": 1,
-                  "color": {"r": 0.45, "g": 0.3, "b": 0.15, "a": 1}} for x, y in _round(ep.trees)]
+        tree = ('"pose":' + _pose("%r", "%r", repr(h / 2)) + f',"size":{{"x":{d!r},"y":{d!r},"z":{h!r}}},'
+                '"bottom_scale":1,"top_scale":1,"color":{"r":0.45,"g":0.3,"b":0.15,"a":1}')
+        trees = ",".join(f"{{{tree}}}" % (x, y) for x, y in _round(ep.trees))
         colors = uav_colors(len(ep.targets)) / 255.0
         r = 2 * w.reach_radius
         targets = [{"pose": _pose_dict(*p), "size": {"x": r, "y": r, "z": r},
                     "color": {"r": round(c[0], 3), "g": round(c[1], 3), "b": round(c[2], 3), "a": 0.35}}
                    for p, c in zip(_round(ep.targets), colors.tolist(), strict=True)]
-        return {"deletions": [{"timestamp": stamp, "type": 1, "id": ""}],
-                "entities": [_entity_dict(stamp, "trees", cylinders=trees), _entity_dict(stamp, "targets", targets),
-                             self._uav_scene(ep, 0, ns)["entities"][0]]}
+        stamp_text = json.dumps(stamp, separators=(",", ":"))
+        return (f'{{"deletions":[{{"timestamp":{stamp_text},"type":1,"id":""}}],"entities":['
+                f'{_entity(stamp_text, "trees", cylinders=trees)},'
+                f'{json.dumps(_entity_dict(stamp, "targets", targets))},'
+                f'{json.dumps(self._uav_scene(ep, 0, ns)["entities"][0])}]}}')
 
     def _uav_scene(self, ep: Episode, t: int, ns: int) -> dict:
         size = 2 * self.world.uav_radius
@@ -603,7 +698,10 @@ class McapWriter:
         return {"deletions": [], "entities": [_entity_dict(_stamp(ns), "uavs", spheres)]}
 
     def close(self) -> None:
-        self._flush_chunk()
+        for name in self._streams:
+            self._flush(name)
+        self._write_chunks(wait=True)
+        self._pool.shutdown()
         self._writer.finish()
         self._file.close()
 
@@ -719,41 +817,60 @@ class RrdWriter:
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
         self.rec.save(str(self.path), default_blueprint=blueprint(first_episode))
         self.rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._cache: dict = {}
+        self._indexes: dict[tuple[int, int], list] = {}
+        self._series = [rr.ComponentDescriptor(name, component_type="rerun.components.Scalar") for name in SERIES]
 
     def _index(self, t_first: int, t_last: int) -> list:
+        """The ``step`` and ``time`` columns of steps t_first .. t_last (built once per range)."""
         import pyarrow as pa
 
-        # pa.array(numpy) without an explicit type is ~1000x faster than TimeColumn's own conversion
-        steps = np.arange(t_first, t_last + 1, dtype=np.int64)
-        return [self.rr.TimeColumn("step", sequence=pa.array(steps)),
+        key = (t_first, t_last)
+        if key not in self._indexes:
+            # pa.array(numpy) without an explicit type is ~1000x faster than TimeColumn's own conversion
+            steps = np.arange(t_first, t_last + 1, dtype=np.int64)
+            self._indexes[key] = [
+                self.rr.TimeColumn("step", sequence=pa.array(steps)),
                 self.rr.TimeColumn("time", duration=(steps * round(self.world.dt * 1e9)).astype("timedelta64[ns]"))]
+        return self._indexes[key]
 
     def write(self, episodes: list[Episode]) -> None:
         for ep in episodes:
             self.write_episode(ep)
+
+    def _constants(self, n: int, offsets: np.ndarray) -> dict:
+        """The static components that every episode of a run shares (colours, radii, the formation points),
+        converted to Arrow once."""
+        key = (n, np.asarray(offsets, np.float32).tobytes())
+        if key not in self._cache:
+            rr, w = self.rr, self.world
+            colors, black = uav_colors(n), np.zeros((1, 3), np.uint8)
+            self._cache[key] = {
+                "trees": rr.Cylinders3D.from_fields(lengths=[w.tree_height], radii=[w.tree_radius],
+                                                    colors=[115, 77, 38]),
+                "targets": rr.Points3D.from_fields(radii=np.r_[np.full(n, w.reach_radius), 0.06],
+                                                   colors=np.concatenate([colors, black])),
+                "trail": rr.LineStrips3D.from_fields(colors=colors, radii=[0.01]),
+                "uavs": rr.Points3D.from_fields(radii=np.full(n, w.uav_radius), colors=colors),
+                "formation": rr.Points3D(np.concatenate([np.zeros((1, 3)), offsets]),
+                                         radii=np.r_[0.05, np.full(n, 0.03)], colors=np.concatenate([black, colors]))}
+        return self._cache[key]
 
     def write_episode(self, ep: Episode) -> None:
         import pyarrow as pa
 
         rr, rec, w = self.rr, self.rec, self.world
         root, n, s = episode_path(ep.episode), ep.position.shape[1], ep.steps
-        colors = uav_colors(n)
-        black = np.zeros((1, 3), np.uint8)
-        h = w.tree_height
-        trees = np.concatenate([ep.trees, np.full((len(ep.trees), 1), h / 2)], axis=1)
-        count = len(trees)
-        rec.log(f"{root}/trees", rr.Cylinders3D(lengths=np.full(count, h), radii=np.full(count, w.tree_radius),
-                                                centers=trees, colors=[115, 77, 38]), static=True)
-        rec.log(f"{root}/targets", rr.Points3D(np.concatenate([ep.targets, ep.leader_target[None]]),
-                                               radii=np.r_[np.full(n, w.reach_radius), 0.06],
-                                               colors=np.concatenate([colors, black])), static=True)
+        const = self._constants(n, ep.offsets)
+        trees = np.concatenate([ep.trees, np.full((len(ep.trees), 1), w.tree_height / 2)], axis=1)
+        rec.log(f"{root}/trees", rr.Cylinders3D.from_fields(centers=trees), const["trees"], static=True)
+        targets = np.concatenate([ep.targets, ep.leader_target[None]])
+        rec.log(f"{root}/targets", rr.Points3D.from_fields(positions=targets), const["targets"], static=True)
         keep = np.unique(np.r_[np.arange(0, s + 1, TRAIL_EVERY), s])  # every few steps and the last
-        rec.log(f"{root}/trail", rr.LineStrips3D(ep.position[keep].transpose(1, 0, 2), colors=colors, radii=0.01),
-                static=True)
-        rec.log(f"{root}/uavs", rr.Points3D.from_fields(radii=np.full(n, w.uav_radius), colors=colors), static=True)
-        rec.log(f"{root}/formation", rr.Points3D(np.concatenate([np.zeros((1, 3)), ep.offsets]),
-                                                 radii=np.r_[0.05, np.full(n, 0.03)],
-                                                 colors=np.concatenate([black, colors])), static=True)
+        rec.log(f"{root}/trail", rr.LineStrips3D.from_fields(strips=ep.position[keep].transpose(1, 0, 2)),
+                const["trail"], static=True)
+        rec.log(f"{root}/uavs", const["uavs"], static=True)
+        rec.log(f"{root}/formation", const["formation"], static=True)
         full = self._index(0, s)
         sizes = np.full(s + 1, n)
         rec.send_columns(f"{root}/uavs", indexes=full,
@@ -762,12 +879,11 @@ class RrdWriter:
         if s == 0:
             return
         # values rounded to float16 precision: float64 with zero low mantissa bytes, which the rrd's LZ4 compresses
-        values = [*(ep.terms[1:, :, j] for j in range(4)), ep.stability[1:]]
+        values = np.concatenate([ep.terms[1:], ep.stability[1:, :, None]], axis=-1).astype(np.float16)
+        values = np.ascontiguousarray(values.astype(np.float64).reshape(s * n, len(SERIES)).T)
         offsets = pa.array(np.arange(0, s * n + 1, n, dtype=np.int32))
-        columns = [_Column(rr.ComponentDescriptor(name, component_type="rerun.components.Scalar"),
-                           pa.ListArray.from_arrays(offsets, pa.array(np.asarray(v, np.float16).astype(np.float64)
-                                                                      .reshape(-1))))
-                   for name, v in zip(SERIES, values, strict=True)]
+        columns = [_Column(d, pa.ListArray.from_arrays(offsets, pa.array(v)))
+                   for d, v in zip(self._series, values, strict=True)]
         rec.send_columns(f"{root}/scalars", indexes=self._index(1, s), columns=columns)
 
     def close(self) -> None:

@@ -10,7 +10,7 @@
 #
 # Resumable: a finished job is skipped, a killed one continues (resume=true). Full run dirs (checkpoints,
 # TensorBoard events, MCAP/RRD recordings) stay under outputs/reproduce/; the small files are copied to
-# results/<arm>/ (first seed) and results/<arm>/seed<S>/ (the others); the APF flew the same episodes in every
+# results/<arm>/ (seed 0) and results/<arm>/seed<S>/ (the others; seeds can run side by side); the APF flew the same episodes in every
 # job (the report counts it once). Wall-clock per job: results/timings.tsv.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -44,9 +44,11 @@ declare -A ARM=(
   [ours_shared_gru]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64"
   [ours_residual]="experiment=ours_residual"
   [ours_shared_residual]="experiment=ours_residual chain.mode=simultaneous_shared"
+  [ours_shared_gru_residual]="experiment=ours_residual chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
-       simultaneous_independent ours_independent chain_select ours_shared_gru ours_residual ours_shared_residual"
+       simultaneous_independent ours_independent chain_select ours_shared_gru ours_residual ours_shared_residual
+       ours_shared_gru_residual"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
@@ -63,7 +65,7 @@ for arm in $ARMS; do
   [[ -n "${ARM[$arm]+x}" ]] || { echo "error: unknown arm $arm (known: $ORDER)" >&2; exit 2; }
   for seed in $SEEDS; do
     dir="$RUNS/$arm/seed$seed"
-    dst="$OUT/$arm"; [[ "$seed" == "$(echo $SEEDS | cut -d' ' -f1)" ]] || dst="$OUT/$arm/seed$seed"
+    dst="$OUT/$arm"; [[ "$seed" == 0 ]] || dst="$OUT/$arm/seed$seed"
     # shellcheck disable=SC2206
     args=(${ARM[$arm]} seed="$seed" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" "${EXTRA[@]}")
     [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *imitation* ]] && args+=(chain.imitation_steps=640)

@@ -324,3 +324,40 @@ def test_sampled_training_rollouts_only_when_enabled(tmp_path):
     off = trainer(0, "off")
     off.run()
     assert not list((tmp_path / "off").rglob("rollouts.*"))
+
+
+def test_values_that_do_not_fit_mid_episode_keep_every_step_in_order(tmp_path):
+    """A NaN and a value too large for the fixed width in the middle of an episode: those steps are rendered
+    apart, yet every step 0 .. S is there once, in order, with per-channel sequence numbers 0, 1, 2, ..."""
+    from formation.config import EnvConfig
+    from formation.rollouts import Episode, McapWriter, World
+
+    rng = np.random.default_rng(1)
+    n, s = 3, 40
+
+    def episode(k: int) -> Episode:
+        return Episode(episode=k, seed=0, split="eval", trees=rng.uniform(0, 6, (5, 2)),
+                       targets=rng.normal(size=(n, 3)), offsets=rng.normal(size=(n, 3)), leader_target=np.zeros(3),
+                       controllers=["apf"] * n,
+                       position=rng.normal(size=(s + 1, n, 3)), velocity=rng.normal(size=(s + 1, n, 3)),
+                       leader=rng.normal(size=(s + 1, 3)), terms=rng.normal(size=(s + 1, n, 4)),
+                       cause=np.zeros((s + 1, n), np.int64), row={"steps": s}, reached=np.zeros(n, bool))
+
+    eps = [episode(k) for k in range(3)]
+    eps[1].velocity[7, 2, 1] = np.nan
+    eps[1].position[8, 0, 0] = 1234.5
+    eps[2].terms[s, 1, 3] = -5000.0  # the last step
+    writer = McapWriter(tmp_path / "x.mcap", World.from_env(EnvConfig()))
+    writer.write(eps)
+    writer.close()
+    with open(tmp_path / "x.mcap", "rb") as f:
+        seen = [(ch.topic, m.sequence, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+    for topic in ("/uav/state", "/scene"):
+        assert [q for t, q, _ in seen if t == topic] == list(range(3 * (s + 1)))
+    states = [m for t, _, m in seen if t == "/uav/state"]
+    assert [(m["episode"], m["step"]) for m in states] == [(k, t) for k in range(3) for t in range(s + 1)]
+    bad = states[s + 1 + 7]
+    assert bad["velocity"][2][1] is None and bad["velocity"][2][0] == pytest.approx(eps[1].velocity[7, 2, 0], abs=1e-3)
+    assert states[s + 1 + 8]["position"][0][0] == pytest.approx(1234.5)
+    assert states[-1]["terms"][1][3] == pytest.approx(-5000.0)
+    assert np.allclose(states[s + 1 + 9]["position"], eps[1].position[9], atol=6e-4)

@@ -1,0 +1,103 @@
+"""Where the bytes of the rollout files go: the same APF episodes written whole, then with one field held
+constant (MCAP) or one entity left out (.rrd), and the difference in size.
+
+    python benchmarks/rollout_sizes.py                    # 300 episodes (about 2 minutes)
+    python benchmarks/rollout_sizes.py --episodes 1000
+
+A field held constant still takes its characters, so the difference is what compression could not remove: the
+information in that field. Sizes in MB for the episodes asked for; the full files scale about linearly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from formation.rollouts import McapWriter, RrdWriter, World  # noqa: E402
+from runners import common  # noqa: E402
+from runners.evaluate import pilots_for, run_episodes  # noqa: E402
+
+
+class _Keep:
+    """A writer that keeps the episodes."""
+
+    def __init__(self):
+        self.episodes = []
+
+    def write(self, episodes):
+        self.episodes += episodes
+
+
+def _constant(episodes, field: str):
+    out = copy.deepcopy(episodes)
+    for ep in out:
+        values = getattr(ep, field)
+        values[1:] = 0.0 if field == "terms" else values[0]
+    return out
+
+
+def _size(path: Path) -> float:
+    return path.stat().st_size / 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=300)
+    args = parser.parse_args()
+    common.register_configs()
+    cfg = common.check_config(common.compose("evaluate", [
+        f"eval.episodes={args.episodes}", f"eval.batch_size={args.episodes}", "eval.progress=false"]))
+    from formation.rollouts import RolloutRecorder
+
+    keep = _Keep()
+    run_episodes(cfg, pilots_for(cfg, "apf"), RolloutRecorder(keep, cfg.eval.seed, cfg.eval.split))
+    world, episodes = World.from_env(cfg.env), keep.episodes
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "x.mcap"
+
+        def mcap(eps) -> float:
+            writer = McapWriter(path, world, {"config": ""})
+            writer.write(eps)
+            writer.close()
+            return _size(path)
+
+        whole = mcap(episodes)
+        print(f"{len(episodes)} episodes, {sum(ep.steps for ep in episodes)} steps")
+        print(f"rollouts.mcap            {whole:7.2f} MB")
+        for field, what in (("position", "positions (/uav/state and /scene)"), ("terms", "reward terms and rewards"),
+                            ("velocity", "velocities"), ("leader", "the leader (desired)")):
+            print(f"  {what:<36} {whole - mcap(_constant(episodes, field)):6.2f} MB")
+        rrd_path = Path(tmp) / "x.rrd"
+        import rerun
+
+        send, log = rerun.RecordingStream.send_columns, rerun.RecordingStream.log
+
+        def rrd(leave_out: str) -> float:
+            def keep_send(self, entity, *a, **kw):
+                return None if entity.endswith(leave_out) else send(self, entity, *a, **kw)
+
+            def keep_log(self, entity, *a, **kw):
+                return None if entity.endswith(leave_out) else log(self, entity, *a, **kw)
+
+            rerun.RecordingStream.send_columns, rerun.RecordingStream.log = keep_send, keep_log
+            try:
+                writer = RrdWriter(rrd_path, world)
+                writer.write(episodes)
+                writer.close()
+            finally:
+                rerun.RecordingStream.send_columns, rerun.RecordingStream.log = send, log
+            return _size(rrd_path)
+
+        whole = rrd("/nothing")
+        print(f"rollouts.rrd             {whole:7.2f} MB")
+        for entity in ("uavs", "scalars", "formation", "trail", "trees", "targets"):
+            print(f"  /episodes/*/{entity:<24} {whole - rrd('/' + entity):6.2f} MB")
+
+
+if __name__ == "__main__":
+    main()
