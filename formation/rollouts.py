@@ -174,17 +174,15 @@ def _tables(decimals: int) -> tuple[np.ndarray, np.ndarray]:
             np.frombuffer("".join(fracs).encode(), np.uint8).reshape(10**decimals, decimals + 1))
 
 
-_TABLES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-
 def _fixed_float(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndarray]:
     """Numbers as fixed-width ASCII: ``values`` (M, K) -> bytes (M, K * (5 + decimals)), each number its sign
     and integer part right-aligned in 4 characters, the point, its decimals; and the rows (M,) bool where some
     value is not finite or not below 1000 in magnitude (those messages are rendered otherwise).
 
-    With 2 or 3 decimals every number is one lookup in a table of all the values the width holds (2 M rows of 8
-    bytes for 3 decimals, read as one uint64 each); with more, the integer part and the decimals are looked up
-    apart."""
+    Every number is one lookup in a table of all the values the width holds (2 M rows of 8 bytes for 3
+    decimals, read as one uint64 each); at most 3 decimals."""
+    if decimals > 3:
+        raise ValueError(f"fixed-width numbers take at most 3 decimals, got {decimals}")
     scale = 10**decimals
     q = np.rint(np.asarray(values, np.float64) * scale)
     fits = np.abs(q) < 10**_INT_DIGITS * scale  # False for NaN and infinities too
@@ -193,21 +191,8 @@ def _fixed_float(values: np.ndarray, decimals: int) -> tuple[np.ndarray, np.ndar
         q = np.where(fits, q, 0.0)
     m, k = q.shape
     width = _INT_DIGITS + 2 + decimals
-    if decimals <= 3:
-        table = _full_table(decimals)
-        words = table[(q + 10**_INT_DIGITS * scale).astype(np.int64)].view(np.uint8).reshape(m, k, 8)
-        return (words.reshape(m, -1) if width == 8 else words[..., :width].reshape(m, -1)), bad
-    if decimals not in _TABLES:
-        ints, fracs = _tables(decimals)
-        _TABLES[decimals] = (ints.copy().view("<u4").ravel(), fracs)
-    ints, fracs = _TABLES[decimals]
-    qi = q.astype(np.int64)
-    ip, fr = np.divmod(np.abs(qi), scale)
-    ip += (qi < 0) * 10**_INT_DIGITS
-    out = np.empty((m, k, width), np.uint8)
-    out[..., : _INT_DIGITS + 1] = ints[ip][..., None].view(np.uint8)
-    out[..., _INT_DIGITS + 1:] = fracs[fr]
-    return out.reshape(m, -1), bad
+    words = _full_table(decimals)[(q + 10**_INT_DIGITS * scale).astype(np.int64)].view(np.uint8).reshape(m, k, 8)
+    return (words.reshape(m, -1) if width == 8 else words[..., :width].reshape(m, -1)), bad
 
 
 _FULL: dict[int, np.ndarray] = {}
@@ -422,14 +407,15 @@ better)."""
 _HEADER = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("sequence", "<u4"),
                     ("log_time", "<u8"), ("publish_time", "<u8")])
 """An MCAP message record's header (31 bytes, packed): opcode, record length, channel id, sequence, times."""
-_MESSAGE_OPCODE = 5
 
 
 def _headers(out: np.ndarray, channel: int, sequence: np.ndarray, ns: np.ndarray) -> None:
     """Write the record headers of M messages of one channel into ``out[:, :31]`` (out: (M, 31 + size) uint8,
     the message bytes after the header)."""
+    from mcap.opcode import Opcode
+
     head = np.empty(len(out), _HEADER)
-    head["opcode"], head["length"], head["channel"] = _MESSAGE_OPCODE, out.shape[1] - 9, channel
+    head["opcode"], head["length"], head["channel"] = Opcode.MESSAGE, out.shape[1] - 9, channel
     head["sequence"], head["log_time"], head["publish_time"] = sequence, ns, ns
     out[:, : _HEADER.itemsize] = head.view(np.uint8).reshape(len(out), _HEADER.itemsize)
 
