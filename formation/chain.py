@@ -215,7 +215,10 @@ class ChainTrainer:
         self._demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None
         self.residual = cfg.ppo.residual == "apf"
         """Policies learn a correction to the APF's action (``ppo.residual=apf``)."""
-        self.policy_extras = {"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if self.residual else {})
+        self.observe_base = cfg.ppo.observe_base
+        """Residual policies also observe the APF's action (``ppo.observe_base``)."""
+        self.policy_extras = ({"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if self.residual else {})
+                              | ({"observe_base": True} if self.observe_base else {}))
         """What every policy file of this run records besides its weights."""
 
     # ------------------------------------------------------------------ state
@@ -255,10 +258,10 @@ class ChainTrainer:
         cfg = self.cfg
         n = cfg.env.num_uavs
         apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device)
-        pilots = Pilots(n, apf, base=apf if self.residual else None)
+        pilots = Pilots(n, apf, base=apf if self.residual else None, observe_base=self.observe_base)
         frozen = {u: p for u, p in self.policies().items() if u not in learners}
         if frozen and cfg.chain.mode == "chain":
-            pilots.assign(sorted(frozen), FrozenPolicies(frozen, self.device))
+            pilots.assign(sorted(frozen), FrozenPolicies(frozen, self.device, observe=pilots.observations))
         pilots.assign(learners, None)
         return pilots
 
@@ -399,8 +402,9 @@ class ChainTrainer:
         stage_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
         base = APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device) if self.residual else None
-        venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, Pilots(n, None, base=base), cfg.ppo.num_envs,
-                             device=self.device, seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
+        pilots = Pilots(n, None, base=base, observe_base=self.observe_base)
+        venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
+                             seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
         group = IndependentLearners(venv, cfg.ppo, self.device)
         try:
             done_before = group.load_latest(stage_dir, self._previous_dir(stage))
@@ -569,7 +573,8 @@ class _UAVView(VecEnv):
         self.episode_length_buf = venv.sim.state.step
 
     def get_observations(self) -> TensorDict:
-        return TensorDict({"policy": self.venv.sim.obs[:, self.uav]}, batch_size=[self.num_envs], device=self.device)
+        obs = self.venv.pilots.observations(self.venv.sim)[:, self.uav]
+        return TensorDict({"policy": obs}, batch_size=[self.num_envs], device=self.device)
 
     def step(self, actions):
         raise RuntimeError("stepped through IndependentLearners, not per UAV")
@@ -663,17 +668,22 @@ def zero_last_layer(actor: torch.nn.Module) -> None:
 
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:
     """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF. Residual policies (their
-    files record ``base: apf``) fly on top of the APF; a run's policies must agree on that."""
+    files record ``base: apf``) fly on top of the APF, and those that record ``observe_base`` also see its action;
+    a run's policies must agree on both."""
     bases = {p.get("base") for p in policies.values()}
     if len(bases) > 1:
         raise PolicyError("the policies mix residual (base apf) and plain ones: they come from different runs")
     residual = bases == {"apf"}
+    observes = {bool(p.get("observe_base")) for p in policies.values()}
+    if len(observes) > 1:
+        raise PolicyError("some policies observe their base's action and some do not: they come from different runs")
+    observe = observes == {True}
 
     def build(sim: ForestSim) -> Pilots:
         apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device)
-        pilots = Pilots(sim.num_uavs, apf, base=apf if residual else None)
+        pilots = Pilots(sim.num_uavs, apf, base=apf if residual else None, observe_base=observe)
         if policies:
-            pilots.assign(sorted(policies), FrozenPolicies(policies, sim.device))
+            pilots.assign(sorted(policies), FrozenPolicies(policies, sim.device, observe=pilots.observations))
         return pilots
 
     return build

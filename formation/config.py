@@ -244,6 +244,9 @@ class PPOConfig:
     residual: str = "none"
     """none (the paper's: the policy's action is the UAV's velocity) or apf (ours: the policy learns a correction
     added to the APF's action, in training and evaluation; a fresh policy starts as the APF exactly)."""
+    observe_base: bool = False
+    """A residual policy also observes its base's action: 33 + 3 inputs (ours; needs ``residual=apf``). The APF's
+    escape mode is memory the 33-dim observation does not hold; its action carries it."""
     mixed_precision: bool = False
     """bfloat16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``; ours): faster where the CPU has
     AMX/AVX-512 bf16, rollouts and evaluation stay float32."""
@@ -467,6 +470,9 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
         raise ConfigError(f"{prefix}.hidden_dims", f"must be a non-empty list of positive sizes, got {ppo.hidden_dims}")
     _choice(f"{prefix}.schedule", ppo.schedule, ("fixed", "adaptive"))
     _choice(f"{prefix}.residual", ppo.residual, ("none", "apf"))
+    if ppo.observe_base and ppo.residual == "none":
+        raise ConfigError(f"{prefix}.observe_base", "observes the base a residual policy flies on: it needs "
+                          f"{prefix}.residual=apf")
     _choice(f"{prefix}.activation", ppo.activation, ("relu", "elu", "tanh", "selu", "leaky_relu", "gelu"))
 
 

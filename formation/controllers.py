@@ -47,12 +47,23 @@ class Pilots:
     With a ``base`` controller (``ppo.residual``) every UAV flies the base's action plus its own: a policy's
     output, an external action, or nothing where the base itself is assigned (the base is called once per
     step for all UAVs, so a stateful base such as the APF advances once).
+
+    With ``observe_base`` (``ppo.observe_base``) the policies also see the base's action: :meth:`observations`
+    appends it to the simulator's observation. The base is then asked once per simulator state (a new
+    ``sim.obs``, or a :meth:`reset`) and its answer kept, so what a policy observed is what the UAV flies on,
+    however often the state is observed.
     """
 
-    def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None):
+    def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None,
+                 observe_base: bool = False):
+        if observe_base and base is None:
+            raise ValueError("observe_base needs a base controller")
         self.num_uavs = num_uavs
         self.assignment: list[Controller | None] = [default] * num_uavs
         self.base = base
+        self.observe_base = observe_base
+        self._base_state: torch.Tensor | None = None  # the sim.obs the kept base action belongs to
+        self._base_action: torch.Tensor | None = None
 
     def assign(self, uavs: list[int] | int, controller: Controller | None) -> Pilots:
         for uav in [uavs] if isinstance(uavs, int) else uavs:
@@ -93,9 +104,25 @@ class Pilots:
             if external is None:
                 raise ValueError(f"UAVs {ext} are flown externally but no actions were given")
             actions[:, ext] = external.to(actions.dtype)
-        return actions if self.base is None else actions + self.base.act(sim)
+        return actions if self.base is None else actions + self.base_actions(sim)
+
+    def base_actions(self, sim: ForestSim) -> torch.Tensor:
+        """The base controller's actions (E, N, 3); with ``observe_base`` kept for the current state."""
+        if not self.observe_base:
+            return self.base.act(sim)
+        if self._base_state is not sim.obs:
+            self._base_action, self._base_state = self.base.act(sim), sim.obs
+        return self._base_action
+
+    def observations(self, sim: ForestSim) -> torch.Tensor:
+        """What the policies observe, (E, N, D): ``sim.obs`` (D = 33), then the base's action with
+        ``observe_base`` (D = 36)."""
+        if not self.observe_base:
+            return sim.obs
+        return torch.cat([sim.obs, self.base_actions(sim).to(sim.obs.dtype)], dim=-1)
 
     def reset(self, env_ids: torch.Tensor) -> None:
+        self._base_state = None  # the base's memory of these envs is about to change
         if len(env_ids):
             controllers = self.controllers()
             if self.base is not None and all(self.base is not c for c in controllers):

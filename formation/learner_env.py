@@ -94,7 +94,7 @@ class LearnerVecEnv(VecEnv):
         pass  # episode lengths belong to the simulator; rsl-rl only sets them for random starts
 
     def get_observations(self) -> TensorDict:
-        obs = self.sim.obs[:, self._idx].reshape(self.num_envs, -1)
+        obs = self.pilots.observations(self.sim)[:, self._idx].reshape(self.num_envs, -1)
         return TensorDict({"policy": obs}, batch_size=[self.num_envs], device=self.device)
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:

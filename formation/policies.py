@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -67,7 +68,10 @@ def save_policy(policy: dict, path: str | Path) -> None:
 def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 3, num_uavs: int | None = None
                 ) -> dict:
     """Read a policy file safely (``weights_only=True``) and check it fits ``obs_dim`` and ``action_dim``, and,
-    where the file records the formation it was trained in (``num_uavs``), that it is ``num_uavs``."""
+    where the file records the formation it was trained in (``num_uavs``), that it is ``num_uavs``.
+
+    ``obs_dim`` is the task's observation size; a policy that observes its base (``observe_base``) takes the
+    base's 3-dim action after it."""
     path = Path(path)
     if not path.is_file():
         raise PolicyError(f"policy file {path} does not exist")
@@ -79,8 +83,12 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
     if not isinstance(policy, dict) or policy.get("format") != POLICY_FORMAT or "weights" not in policy:
         raise PolicyError(f"policy file {path} is not a policy of this project")
     got_obs, got_act = policy_obs_dim(policy), policy["weights"][-1].shape[0]
-    if obs_dim is not None and got_obs != obs_dim:
-        raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {obs_dim}")
+    if policy.get("observe_base") and policy.get("base") is None:
+        raise PolicyError(f"policy file {path} observes a base controller but records none")
+    extra = 3 if policy.get("observe_base") else 0
+    if obs_dim is not None and got_obs != obs_dim + extra:
+        seen = f"{obs_dim} + 3 (its base's action)" if extra else f"{obs_dim}"
+        raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {seen}")
     if got_act != action_dim:
         raise PolicyError(f"policy file {path} outputs {got_act} actions, the task takes {action_dim}")
     if policy.get("base") not in (None, "apf"):
@@ -117,7 +125,10 @@ class FrozenPolicies:
 
     name = "policy"
 
-    def __init__(self, policies: dict[int, dict], device: torch.device | str):
+    def __init__(self, policies: dict[int, dict], device: torch.device | str,
+                 observe: Callable[[ForestSim], torch.Tensor] | None = None):
+        """``observe(sim)`` gives the observations (E, N, D) the policies take (default ``sim.obs``; policies
+        that observe their base take :meth:`formation.controllers.Pilots.observations`)."""
         if not policies:
             raise ValueError("FrozenPolicies needs at least one policy")
         self.uavs = sorted(policies)
@@ -128,6 +139,8 @@ class FrozenPolicies:
         if len(shapes) != 1 or len(activations) != 1 or len(memory) != 1:
             raise ValueError("frozen policies must share one architecture to be stacked")
         self.activation = _ACTIVATIONS[activations.pop()]
+        self.observe = observe
+        self.obs_dim = policy_obs_dim(stack[0])
         self.weights = [torch.stack([p["weights"][i] for p in stack]).transpose(1, 2).contiguous().to(device)
                         for i in range(len(stack[0]["weights"]))]
         self.biases = [torch.stack([p["biases"][i] for p in stack]).unsqueeze(1).to(device)
@@ -166,7 +179,10 @@ class FrozenPolicies:
 
     def act(self, sim: ForestSim) -> torch.Tensor:
         actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
-        obs = sim.obs[:, self.uavs].transpose(0, 1)
+        obs = (sim.obs if self.observe is None else self.observe(sim))[:, self.uavs].transpose(0, 1)
+        if obs.shape[-1] != self.obs_dim:
+            raise PolicyError(f"the frozen policies take {self.obs_dim}-dim observations, they were given "
+                              f"{obs.shape[-1]} (policies that observe their base need Pilots.observations)")
         actions[:, self.uavs] = self.forward(obs).transpose(0, 1)
         return actions
 

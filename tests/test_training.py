@@ -394,6 +394,58 @@ def test_residual_pilots_add_the_base_once_to_every_uav_and_reset_it():
     torch.testing.assert_close(plain.actions(sim, external)[:, 1], torch.full((4, 3), 0.05))
 
 
+def test_observing_pilots_ask_the_base_once_per_state_and_show_its_action():
+    sim = ForestSim(EnvConfig(num_uavs=3), RewardConfig(), 4)
+    base = _Counting(0.1)
+    pilots = Pilots(3, base, base=base, observe_base=True).assign(1, None)
+    obs = pilots.observations(sim)
+    assert obs.shape == (4, 3, 36) and base.calls == 1
+    torch.testing.assert_close(obs[..., :33], sim.obs)
+    torch.testing.assert_close(obs[..., 33:], torch.full((4, 3, 3), 0.1))
+    pilots.observations(sim)
+    actions = pilots.actions(sim, torch.full((4, 1, 3), 0.05))
+    assert base.calls == 1  # observed twice and flown: one call, so the UAV flies on what its policy saw
+    torch.testing.assert_close(actions[:, 1], torch.full((4, 3), 0.15))
+    sim.step(actions)
+    pilots.observations(sim)
+    assert base.calls == 2  # a new state
+    pilots.reset(torch.tensor([0]))
+    pilots.actions(sim, torch.zeros(4, 1, 3))
+    assert base.calls == 3 and base.resets == 1  # a reset changes the base's memory: asked again
+    assert Pilots(3, base, base=base).observations(sim) is sim.obs
+    with pytest.raises(ValueError, match="needs a base"):
+        Pilots(3, base, observe_base=True)
+
+
+def test_frozen_policies_that_observe_their_base_take_it_after_the_observation(tmp_path):
+    from formation.policies import PolicyError
+
+    torch.manual_seed(0)
+    sim = ForestSim(EnvConfig(num_uavs=3), RewardConfig(), 5)
+    sim.reset()
+    base = _Counting(0.2)
+    pilots = Pilots(3, base, base=base, observe_base=True)
+    policy = policy_from_actor(make_actor(36, True), "relu") | {"base": "apf", "observe_base": True}
+    frozen = FrozenPolicies({0: policy, 2: policy}, "cpu", observe=pilots.observations)
+    pilots.assign([0, 2], frozen)
+    seen = torch.cat([sim.obs, torch.full((5, 3, 3), 0.2)], dim=-1)
+    actions = pilots.actions(sim)
+    for u in (0, 2):
+        torch.testing.assert_close(actions[:, u], policy_forward(policy, seen[:, u]) + 0.2)
+    torch.testing.assert_close(actions[:, 1], torch.full((5, 3), 0.2))
+    with pytest.raises(PolicyError, match="take 36-dim observations, they were given 33"):
+        FrozenPolicies({0: policy}, "cpu").act(sim)
+    path = tmp_path / "p.pt"
+    save_policy(policy, path)
+    assert load_policy(path, 33)["observe_base"]  # the task's 33, plus the base's 3
+    save_policy({k: v for k, v in policy.items() if k != "observe_base"}, path)
+    with pytest.raises(PolicyError, match="expects 36-dim observations, the task gives 33"):
+        load_policy(path, 33)
+    save_policy({k: v for k, v in policy.items() if k != "base"}, path)
+    with pytest.raises(PolicyError, match="observes a base controller but records none"):
+        load_policy(path, 33)
+
+
 def test_zero_residual_policies_fly_the_apfs_episodes_exactly_and_bases_do_not_mix():
     from formation.chain import make_frozen_pilots, zero_last_layer
     from formation.evaluate import run_episodes
@@ -414,6 +466,12 @@ def test_zero_residual_policies_fly_the_apfs_episodes_exactly_and_bases_do_not_m
     assert without_base != apf  # zero velocity: the same policy without its base hovers
     with pytest.raises(PolicyError, match="mix residual"):
         make_frozen_pilots(cfg, {0: policy, 1: policy_from_actor(actor, "relu")})
+    observer = make_actor(36, True)
+    zero_last_layer(observer)
+    observing = policy_from_actor(observer, "relu") | {"base": "apf", "observe_base": True}
+    assert run_episodes(cfg, make_frozen_pilots(cfg, {u: observing for u in range(3)})) == apf
+    with pytest.raises(PolicyError, match="some policies observe"):
+        make_frozen_pilots(cfg, {0: policy, 1: observing})
 
 
 _NO_INFO = {"collect_time": 0.0, "learn_time": 0.0, "action_std": torch.ones(1)}
@@ -452,18 +510,18 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
     cfg.env.num_uavs, cfg.env.max_steps = 2, 30
     cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 1, 256, 0
     cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
-    obs = torch.randn(32, 33)
-    for residual in ("apf", "none"):
-        cfg.ppo.residual = residual
+    for residual, observe in (("apf", False), ("apf", True), ("none", False)):
+        cfg.ppo.residual, cfg.ppo.observe_base = residual, observe
         bases.clear(), updates.clear()
-        trainer = ChainTrainer(cfg, tmp_path / residual, progress=False)
+        trainer = ChainTrainer(cfg, tmp_path / f"{residual}{observe}", progress=False)
         trainer.run()
         policies = trainer.policies()
         assert set(policies) == {0, 1} and len(updates) >= 4
         assert all((b is not None) == (residual == "apf") for b in bases)  # the learners fly on the APF
         for u, p in policies.items():
             assert p.get("base") == (None if residual == "none" else "apf")
-            out = policy_forward(p, obs)
+            assert bool(p.get("observe_base")) == observe
+            out = policy_forward(p, torch.randn(32, 36 if observe else 33))
             if residual == "apf":
                 had = sum(1 for x in updates if x in (u, -1, -2))
                 torch.testing.assert_close(out, torch.full_like(out, float(had)), rtol=0, atol=0)

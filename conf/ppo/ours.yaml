@@ -37,6 +37,8 @@ obs_normalization: true
 rnn_hidden_dim: 0
 # base the policy's action is added to: none | apf (ours: none, the paper's; apf learns a correction to the APF)
 residual: none
+# a residual policy also observes its base's action (33 + 3 inputs), bool (ours: off)
+observe_base: false
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
 # parallel envs of the learner, count (ours: 256, so a 1 M stage gets 163 updates instead of 41)

@@ -37,6 +37,8 @@ obs_normalization: false
 rnn_hidden_dim: 0
 # base the policy's action is added to: none | apf (paper: none, the policy's action is the velocity)
 residual: none
+# a residual policy also observes its base's action (33 + 3 inputs), bool (paper: off, the 33-dim observation)
+observe_base: false
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
 # parallel envs of the learner, count (ours)
