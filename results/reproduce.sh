@@ -49,11 +49,13 @@ declare -A ARM=(
   [ours_shared_residual_bonus300]="experiment=ours_residual chain.mode=simultaneous_shared reward.arrival_bonus=300"
   [ours_shared_residual_observe]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_base=true"
   [ours_residual_observe]="experiment=ours_residual ppo.observe_base=true"
+  [ours_shared_residual_slow]="experiment=ours_residual chain.mode=simultaneous_shared ppo.schedule=fixed ppo.learning_rate=1e-4"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
        simultaneous_independent ours_independent chain_select ours_shared_gru ours_residual ours_shared_residual
        ours_shared_gru_residual ours_shared_residual_bonus
-       ours_shared_residual_bonus300 ours_shared_residual_observe ours_residual_observe"
+       ours_shared_residual_bonus300 ours_shared_residual_observe ours_residual_observe
+       ours_shared_residual_slow"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
