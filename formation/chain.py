@@ -670,14 +670,14 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[Fore
     """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF. Residual policies (their
     files record ``base: apf``) fly on top of the APF, and those that record ``observe_base`` also see its action;
     a run's policies must agree on both."""
-    bases = {p.get("base") for p in policies.values()}
-    if len(bases) > 1:
-        raise PolicyError("the policies mix residual (base apf) and plain ones: they come from different runs")
-    residual = bases == {"apf"}
-    observes = {bool(p.get("observe_base")) for p in policies.values()}
-    if len(observes) > 1:
-        raise PolicyError("some policies observe their base's action and some do not: they come from different runs")
-    observe = observes == {True}
+    def agreed(key: str, mix: str):
+        values = {p.get(key) for p in policies.values()}
+        if len(values) > 1:
+            raise PolicyError(f"{mix}: they come from different runs")
+        return values.pop() if values else None
+
+    residual = agreed("base", "the policies mix residual (base apf) and plain ones") == "apf"
+    observe = bool(agreed("observe_base", "some policies observe their base's action and some do not"))
 
     def build(sim: ForestSim) -> Pilots:
         apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device)

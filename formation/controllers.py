@@ -50,8 +50,8 @@ class Pilots:
 
     With ``observe_base`` (``ppo.observe_base``) the policies also see the base's action: :meth:`observations`
     appends it to the simulator's observation. The base is then asked once per simulator state (a new
-    ``sim.obs``, or a :meth:`reset`) and its answer kept, so what a policy observed is what the UAV flies on,
-    however often the state is observed.
+    ``sim.obs``, or a :meth:`reset`) and its answer and the observation built from it are kept, so what a policy
+    observed is what the UAV flies on, however often the state is observed.
     """
 
     def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None,
@@ -62,8 +62,8 @@ class Pilots:
         self.assignment: list[Controller | None] = [default] * num_uavs
         self.base = base
         self.observe_base = observe_base
-        self._base_state: torch.Tensor | None = None  # the sim.obs the kept base action belongs to
-        self._base_action: torch.Tensor | None = None
+        self._kept: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        """With ``observe_base``: (the sim.obs it belongs to, the base's action, the observation with it)."""
 
     def assign(self, uavs: list[int] | int, controller: Controller | None) -> Pilots:
         for uav in [uavs] if isinstance(uavs, int) else uavs:
@@ -108,21 +108,21 @@ class Pilots:
 
     def base_actions(self, sim: ForestSim) -> torch.Tensor:
         """The base controller's actions (E, N, 3); with ``observe_base`` kept for the current state."""
-        if not self.observe_base:
-            return self.base.act(sim)
-        if self._base_state is not sim.obs:
-            self._base_action, self._base_state = self.base.act(sim), sim.obs
-        return self._base_action
+        return self._observed(sim)[1] if self.observe_base else self.base.act(sim)
 
     def observations(self, sim: ForestSim) -> torch.Tensor:
         """What the policies observe, (E, N, D): ``sim.obs`` (D = 33), then the base's action with
         ``observe_base`` (D = 36)."""
-        if not self.observe_base:
-            return sim.obs
-        return torch.cat([sim.obs, self.base_actions(sim).to(sim.obs.dtype)], dim=-1)
+        return self._observed(sim)[2] if self.observe_base else sim.obs
+
+    def _observed(self, sim: ForestSim) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if self._kept is None or self._kept[0] is not sim.obs:
+            action = self.base.act(sim)
+            self._kept = (sim.obs, action, torch.cat([sim.obs, action], dim=-1))
+        return self._kept
 
     def reset(self, env_ids: torch.Tensor) -> None:
-        self._base_state = None  # the base's memory of these envs is about to change
+        self._kept = None  # the base's memory of these envs is about to change
         if len(env_ids):
             controllers = self.controllers()
             if self.base is not None and all(self.base is not c for c in controllers):
