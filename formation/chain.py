@@ -97,7 +97,7 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
                       "value_loss_coef": ppo.value_loss_coef, "max_grad_norm": ppo.max_grad_norm,
                       "schedule": ppo.schedule, "desired_kl": ppo.desired_kl,
                       "use_mixed_precision": ppo.mixed_precision},
-        "actor": {**model, "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": ppo.init_std}},
+        "actor": {**model, "distribution_cfg": distribution_cfg(ppo)},
         "critic": dict(model),
         "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
         "num_steps_per_env": ppo.num_steps_per_env,
@@ -105,6 +105,14 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
         "logger": "tensorboard",
         "check_for_nan": True,
     }
+
+
+def distribution_cfg(ppo: PPOConfig) -> dict:
+    """rsl-rl's action distribution for ``ppo.std``: one learned std per axis, or a log std output per state
+    (its std head starts at zero weights and ``log(init_std)`` bias: ``init_std`` in every state)."""
+    if ppo.std == "state":
+        return {"class_name": "HeteroscedasticGaussianDistribution", "init_std": ppo.init_std, "std_type": "log"}
+    return {"class_name": "GaussianDistribution", "init_std": ppo.init_std}
 
 
 def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num_epochs: int = 8
@@ -659,11 +667,13 @@ class _RewardBuffer:
 
 
 def zero_last_layer(actor: torch.nn.Module) -> None:
-    """Zero the output layer of an rsl-rl actor, so its mean action is 0: a residual policy starts as its base."""
+    """Zero the mean rows of an rsl-rl actor's output layer, so its mean action is 0: a residual policy starts as
+    its base. The rows of a per-state std (``ppo.std=state``, after the mean's) keep their initial values."""
     last = [m for m in actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1]
+    mean_rows = actor.distribution.output_dim if actor.distribution is not None else last.out_features
     with torch.no_grad():
-        last.weight.zero_()
-        last.bias.zero_()
+        last.weight[:mean_rows].zero_()
+        last.bias[:mean_rows].zero_()
 
 
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:

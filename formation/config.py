@@ -236,6 +236,10 @@ class PPOConfig:
     """Hidden activation (paper)."""
     init_std: float = 1.0
     """Initial Gaussian std, m/s (rsl-rl's default; ours to change)."""
+    std: str = "axis"
+    """Exploration std: axis (the paper's and rsl-rl's default: one learned std per action axis, the same in
+    every state) or state (ours: the actor also outputs a log std per state, rsl-rl's
+    ``HeteroscedasticGaussianDistribution``, so it can explore more where it is stuck)."""
     obs_normalization: bool = False
     """Empirical observation normalisation (ours)."""
     rnn_hidden_dim: int = 0
@@ -470,6 +474,7 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
         raise ConfigError(f"{prefix}.hidden_dims", f"must be a non-empty list of positive sizes, got {ppo.hidden_dims}")
     _choice(f"{prefix}.schedule", ppo.schedule, ("fixed", "adaptive"))
     _choice(f"{prefix}.residual", ppo.residual, ("none", "apf"))
+    _choice(f"{prefix}.std", ppo.std, ("axis", "state"))
     if ppo.observe_base and ppo.residual == "none":
         raise ConfigError(f"{prefix}.observe_base", "observes the base a residual policy flies on: it needs "
                           f"{prefix}.residual=apf")

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from rsl_rl.modules.distribution import HeteroscedasticGaussianDistribution
 
 from formation.sim import ForestSim
 
@@ -35,6 +36,9 @@ def policy_from_actor(actor: torch.nn.Module, activation: str) -> dict:
     layer_ids = sorted({int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k))})
     weights = [state[f"mlp.{i}.weight"] for i in layer_ids]
     biases = [state[f"mlp.{i}.bias"] for i in layer_ids]
+    distribution = getattr(actor, "distribution", None)
+    if isinstance(distribution, HeteroscedasticGaussianDistribution):  # the mean's rows, then a log std per state
+        weights[-1], biases[-1] = weights[-1][: distribution.output_dim], biases[-1][: distribution.output_dim]
     gru = None
     if "rnn.rnn.weight_ih_l0" in state:
         if "rnn.rnn.weight_ih_l1" in state or not isinstance(actor.rnn.rnn, torch.nn.GRU):

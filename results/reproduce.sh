@@ -50,12 +50,13 @@ declare -A ARM=(
   [ours_shared_residual_observe]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_base=true"
   [ours_residual_observe]="experiment=ours_residual ppo.observe_base=true"
   [ours_shared_residual_slow]="experiment=ours_residual chain.mode=simultaneous_shared ppo.schedule=fixed ppo.learning_rate=1e-4"
+  [ours_shared_residual_state_std]="experiment=ours_residual chain.mode=simultaneous_shared ppo.std=state"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
        simultaneous_independent ours_independent chain_select ours_shared_gru ours_residual ours_shared_residual
        ours_shared_gru_residual ours_shared_residual_bonus
        ours_shared_residual_bonus300 ours_shared_residual_observe ours_residual_observe
-       ours_shared_residual_slow"
+       ours_shared_residual_slow ours_shared_residual_state_std"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"

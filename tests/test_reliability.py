@@ -319,6 +319,7 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["experiment=ours_imitation", "ppo.rnn_hidden_dim=32"], "chain.imitation_steps: fits a feed-forward actor"),
     (["ppo.residual=pid"], "ppo.residual=pid: unknown value 'pid'; choose one of none, apf"),
     (["ppo.observe_base=true"], "observes the base a residual policy flies on: it needs ppo.residual=apf"),
+    (["ppo.std=wide"], "ppo.std=wide: unknown value 'wide'; choose one of axis, state"),
     (["experiment=ours_imitation", "ppo.residual=apf"], "chain.imitation_steps: fits an actor to the APF"),
 ])
 def test_impossible_training_values_and_misspelt_keys(args, needle, capsys):

@@ -510,10 +510,11 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
     cfg.env.num_uavs, cfg.env.max_steps = 2, 30
     cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 1, 256, 0
     cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
-    for residual, observe in (("apf", False), ("apf", True), ("none", False)):
-        cfg.ppo.residual, cfg.ppo.observe_base = residual, observe
+    for residual, observe, std in (("apf", False, "axis"), ("apf", True, "axis"), ("apf", False, "state"),
+                                   ("none", False, "axis")):
+        cfg.ppo.residual, cfg.ppo.observe_base, cfg.ppo.std = residual, observe, std
         bases.clear(), updates.clear()
-        trainer = ChainTrainer(cfg, tmp_path / f"{residual}{observe}", progress=False)
+        trainer = ChainTrainer(cfg, tmp_path / f"{residual}{observe}{std}", progress=False)
         trainer.run()
         policies = trainer.policies()
         assert set(policies) == {0, 1} and len(updates) >= 4
@@ -527,6 +528,48 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
                 torch.testing.assert_close(out, torch.full_like(out, float(had)), rtol=0, atol=0)
             else:
                 assert not torch.allclose(out, out[:1].expand_as(out))  # the initial weights still act
+
+
+@pytest.mark.parametrize("rnn", [0, 8])
+def test_a_per_state_std_starts_at_init_std_and_its_policy_file_keeps_the_mean_only(rnn):
+    """``ppo.std=state``: the actor outputs a mean and a log std per state. Zeroing a residual start zeroes the
+    mean only; the frozen policy is the mean's rows and flies the actor's mean action."""
+    from formation.chain import zero_last_layer
+
+    ppo = PPOConfig(std="state", init_std=0.05, obs_normalization=True, rnn_hidden_dim=rnn)
+    cfg = train_cfg_dict(ppo)["actor"]
+    assert cfg["distribution_cfg"]["class_name"] == "HeteroscedasticGaussianDistribution"
+    kind = cfg.pop("class_name")
+    model_cls = RNNModel if kind == "RNNModel" else MLPModel
+    obs = TensorDict({"policy": torch.randn(64, 33)}, batch_size=[64])
+    actor = model_cls(obs, {"actor": ["policy"]}, "actor", 3, **cfg)
+    last = [m for m in actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():  # any hidden and mean weights (rsl-rl starts the std rows at 0 and log 0.05), then zero
+        for param in actor.mlp.parameters():
+            if param is not last.weight and param is not last.bias:
+                param.add_(torch.randn_like(param))
+        last.weight[:3].normal_(), last.bias[:3].normal_()
+    zero_last_layer(actor)
+    actor.update_normalization(obs)
+    if rnn:
+        actor.reset()
+    actor(obs, stochastic_output=True)
+    torch.testing.assert_close(actor.output_mean, torch.zeros(64, 3))
+    torch.testing.assert_close(actor.output_std, torch.full((64, 3), 0.05))
+    with torch.no_grad():
+        last.weight.add_(torch.randn_like(last.weight))  # a trained actor: mean and std both depend on the state
+    if rnn:
+        actor.reset()
+    actor(obs, stochastic_output=True)
+    std = actor.output_std
+    assert std.std() > 0
+    policy = policy_from_actor(actor, ppo.activation)
+    assert policy["weights"][-1].shape == (3, 64) and policy["biases"][-1].shape == (3,)
+    if rnn:
+        actor.reset()
+    expected = actor(obs).detach()
+    got = policy_forward(policy, obs["policy"])
+    torch.testing.assert_close(got[0] if rnn else got, expected, rtol=1e-5, atol=1e-6)
 
 
 def test_evaluating_a_residual_run_uses_the_apf_it_was_trained_on(tmp_path):

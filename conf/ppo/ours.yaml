@@ -31,6 +31,8 @@ hidden_dims: [64, 64]
 activation: relu
 # initial std of the Gaussian policy, m/s (ours: 0.3, fitted to the +-0.4 action range; rsl-rl: 1.0)
 init_std: 0.3
+# exploration std: axis (one learned std per action axis) | state (the actor outputs a log std per state) (ours: axis)
+std: axis
 # empirical observation normalisation, bool (ours: on)
 obs_normalization: true
 # GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)

@@ -31,6 +31,8 @@ hidden_dims: [64, 64]
 activation: relu
 # initial std of the Gaussian policy, m/s (rsl-rl's default 1.0; the action range is +-0.4)
 init_std: 1.0
+# exploration std: axis (one learned std per action axis) | state (the actor outputs a log std per state) (paper: a Gaussian policy; rsl-rl's default, axis)
+std: axis
 # empirical observation normalisation, bool (ours)
 obs_normalization: false
 # GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)
