@@ -13,6 +13,7 @@ unfinished one) and loses nothing.
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import json
 import logging
@@ -33,9 +34,11 @@ from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 from tqdm import tqdm
 
+from formation import rng
 from formation.apf import APF
 from formation.config import ChainConfig, Config, PPOConfig, TrainConfig
 from formation.controllers import Pilots
+from formation.evaluate import run_episodes
 from formation.imitation import apf_demonstrations, fit_actor
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
@@ -44,6 +47,7 @@ from formation.rollouts import TrainingRecorder, World, run_metadata
 from formation.sim import ForestSim
 
 STATE_FILE = "state.json"
+HARD_FILE = "hard_episodes.json"
 
 
 class RunError(RuntimeError):
@@ -281,7 +285,8 @@ class ChainTrainer:
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
         pilots = self._pilots(cfg.ppo.num_envs, learners)
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
-                             seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
+                             seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
+                             episode_pool=self._hard_pool())
         bar = tqdm(total=self.iterations, desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]", unit="it",
                    disable=not self.progress, leave=True)
         started = time.time()
@@ -372,6 +377,40 @@ class ChainTrainer:
         commit = json.loads(meta.read_text()).get("git_commit", "unknown") if meta.exists() else "unknown"
         return run_metadata(config.read_text() if config.exists() else "", commit)
 
+    def _hard_pool(self) -> tuple[torch.Tensor, float] | None:
+        """(episode keys, ``chain.hard_fraction``) of the training episodes the APF fails, or None (off).
+
+        The APF flies ``chain.hard_screen`` episodes of a training stream no stage trains on, once per run; the
+        failures' indices are kept in ``hard_episodes.json``, so a resumed run mixes in the same ones."""
+        chain = self.cfg.chain
+        if chain.hard_fraction <= 0:
+            return None
+        path = self.run_dir / HARD_FILE
+        seed = self.cfg.seed * 100_003 + 90_000
+        if path.exists():
+            found = json.loads(path.read_text())
+        else:
+            screen = copy.deepcopy(self.cfg)
+            screen.eval.split, screen.eval.seed, screen.eval.episodes = "train", seed, chain.hard_screen
+            screen.eval.progress = self.progress
+            apf = lambda sim: Pilots(sim.num_uavs, APF(screen.apf, screen.env, sim.num_envs, sim.num_uavs,  # noqa: E731
+                                                      sim.device))
+            started = time.time()
+            rows = run_episodes(screen, apf)
+            failed = [r["episode"] for r in rows if not r["success"]]
+            if not failed:
+                raise RunError(f"the APF succeeds in all {len(rows)} screened training episodes: no hard episodes "
+                               "to mix in (raise chain.hard_screen or set chain.hard_fraction=0)")
+            found = {"split": "train", "seed": seed, "screened": len(rows), "episodes": failed,
+                     "timeouts": sum(r["timeout"] for r in rows), "seconds": time.time() - started}
+            write_json(path, found)
+            if self.progress:
+                tqdm.write(f"hard episodes: the APF fails {len(failed)} of {len(rows)} training episodes "
+                           f"({found['timeouts']} time-outs); {chain.hard_fraction:.0%} of training episodes "
+                           "come from them")
+        keys = rng.episode_keys(found["split"], found["seed"], torch.tensor(found["episodes"], dtype=torch.int64))
+        return keys.to(self.device), chain.hard_fraction
+
     def _imitate(self, runner: StageRunner, stage: Stage) -> None:
         """Fit the fresh actor to APF demonstrations (``chain.imitation_steps``), the same ones for every UAV."""
         chain = self.cfg.chain
@@ -412,7 +451,8 @@ class ChainTrainer:
         base = APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device) if self.residual else None
         pilots = Pilots(n, None, base=base, observe_base=self.observe_base)
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
-                             seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile)
+                             seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
+                             episode_pool=self._hard_pool())
         group = IndependentLearners(venv, cfg.ppo, self.device)
         try:
             done_before = group.load_latest(stage_dir, self._previous_dir(stage))

@@ -291,6 +291,11 @@ class ChainConfig:
     """Every K PPO iterations of a stage, and at its start, score the learner's policy on the quick evaluation
     (``stage_eval_episodes`` training-split episodes); the stage keeps the best-scoring one, not the last
     (ours; 0 = off, the paper's: the last)."""
+    hard_fraction: float = 0.0
+    """Fraction of the training episodes drawn from the forests where the APF fails (ours; 0 = off, the paper's:
+    every training episode fresh). The APF flies ``hard_screen`` training episodes first to find them."""
+    hard_screen: int = 4000
+    """Training episodes the APF flies, once per run, to find its failures for ``hard_fraction`` (ours)."""
 
 
 @dataclass
@@ -504,6 +509,10 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
     if chain.select_every > 0 and chain.stage_eval_episodes == 0:
         raise ConfigError(f"{prefix}.select_every", "scores policies on the quick evaluation: needs "
                           f"{prefix}.stage_eval_episodes > 0")
+    if not 0 <= chain.hard_fraction <= 1:
+        raise ConfigError(f"{prefix}.hard_fraction", f"must be in [0, 1], got {chain.hard_fraction}")
+    if chain.hard_fraction > 0 and chain.hard_screen < 1:
+        raise ConfigError(f"{prefix}.hard_screen", f"must be at least 1 to find hard episodes, got {chain.hard_screen}")
     if chain.select_every > 0 and chain.mode == "simultaneous_independent":
         raise ConfigError(f"{prefix}.select_every", "is not available in mode simultaneous_independent")
 

@@ -22,6 +22,7 @@ Speed-ups that keep the meaning of SPEC 2-5:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -619,6 +620,9 @@ class LayoutQueue:
 
     def __init__(self, offsets: torch.Tensor, env: EnvConfig, num_slots: int, ahead: int, phantom: float):
         self.offsets, self.env, self.num_slots, self.ahead, self.phantom = offsets, env, num_slots, ahead, phantom
+        self.keys: Callable[[str, int, torch.Tensor], torch.Tensor] = rng.episode_keys
+        """Episode keys of (split, seed, episode indices): the stream's own, or a mix (``ForestSim.set_episode_pool``;
+        set ``stream`` to None when it changes)."""
         self.stream: tuple[str, int] | None = None
         self.first = 0
         self.layouts: Layouts | None = None
@@ -642,7 +646,7 @@ class LayoutQueue:
 
     def _sample(self, split: str, seed: int, lo: int, hi: int) -> Layouts:
         device = self.offsets.device
-        keys = rng.episode_keys(split, seed, torch.arange(lo, hi, device=device))
+        keys = self.keys(split, seed, torch.arange(lo, hi, device=device))
         layout = sample_layout(keys, self.offsets, self.env)
         trees = torch.full((hi - lo, self.num_slots, 2), self.phantom, device=device)
         trees[:, : layout.trees.shape[1]] = layout.trees

@@ -57,11 +57,14 @@ class LearnerVecEnv(VecEnv):
         device: torch device.
         seed: seed of the training episode stream (split ``train``).
         compile: the simulator's compile mode.
+        sim: a simulator to use instead of a new one.
+        episode_pool: (episode keys, fraction) for :meth:`ForestSim.set_episode_pool`: a fraction of the training
+            episodes flies those episodes (``chain.hard_fraction``); None: the stream's own.
     """
 
     def __init__(self, env: EnvConfig, reward: RewardConfig, heuristic: HeuristicConfig, pilots: Pilots,
                  num_envs: int, device: str | torch.device = "cpu", seed: int = 0, compile: str = "off",
-                 sim: ForestSim | None = None):
+                 sim: ForestSim | None = None, episode_pool: tuple[torch.Tensor, float] | None = None):
         self.learners = pilots.external
         if not self.learners:
             raise ValueError("no learner: every UAV has a controller")
@@ -71,6 +74,9 @@ class LearnerVecEnv(VecEnv):
         self.sim = sim or ForestSim(env, reward, num_envs, device=device, split="train", seed=seed, watched=watched,
                                     auto_reset=True, compile=compile)
         self.sim.watched = watched.to(self.sim.device)
+        if episode_pool is not None:  # (episode keys, fraction): restart every env from the mixed stream
+            self.sim.set_episode_pool(*episode_pool)
+            self.sim.reset()
         self.k = len(self.learners)
         self.num_envs = num_envs * self.k
         self.num_actions = 3

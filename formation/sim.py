@@ -21,6 +21,8 @@ from formation.patterns import formation_offsets
 
 PHANTOM = 1.0e4
 """Where padding trees stand (m) when a forest has fewer trees than observation slots."""
+POOL_DRAW = 1 << 30
+"""First draw of an episode's key that ``ForestSim.set_episode_pool`` uses (the forest's draws stay far below)."""
 
 
 @dataclass
@@ -152,6 +154,8 @@ class ForestSim:
         self._step_t = compiled(kernels.sim_step_t, compile)
         self._layouts = kernels.LayoutQueue(self.offsets, env, self.num_tree_slots, ahead=max(256, min(num_envs, 1024)),
                                             phantom=PHANTOM)
+        self._pool: tuple[torch.Tensor, float] | None = None
+        self._layouts.keys = self._episode_keys
         self._next_episode = 0
         self.state = self._empty_state()
         self.obs = torch.zeros(num_envs, self.num_uavs, self.obs_dim, device=self.device)
@@ -189,10 +193,32 @@ class ForestSim:
         """Point automatic resets at another stream of episodes."""
         self.seed, self.split, self._next_episode = seed, split or self.split, next_episode
 
+    def set_episode_pool(self, keys: torch.Tensor | None, fraction: float = 0.0) -> None:
+        """Fly a ``fraction`` of the stream's episodes from a pool of other episodes instead.
+
+        ``keys`` are episode keys (``rng.episode_keys``) of any streams, such as the training forests where the
+        APF failed. Episode i of the stream is replaced when a draw of its own key falls below ``fraction``, by
+        the pool's episode at a second draw of it: the mix depends only on (split, seed, i), like the stream.
+        ``None`` or 0 restores the stream's own episodes.
+        """
+        if keys is not None and fraction > 0 and len(keys) == 0:
+            raise ValueError("an episode pool needs at least one episode")
+        self._pool = None if keys is None or fraction <= 0 else (keys.to(self.device, torch.int64), float(fraction))
+        self._layouts.stream = None  # layouts sampled ahead belong to the old mix
+
+    def _episode_keys(self, split: str, seed: int, episodes: torch.Tensor) -> torch.Tensor:
+        keys = rng.episode_keys(split, seed, episodes)
+        if self._pool is None:
+            return keys
+        pool, fraction = self._pool
+        draw = rng.uniform(keys, 2, offset=POOL_DRAW)
+        pick = (draw[..., 1] * len(pool)).long().clamp(max=len(pool) - 1)
+        return torch.where(draw[..., 0] < fraction, pool[pick], keys)
+
     def _start(self, env_ids: torch.Tensor, episodes: torch.Tensor) -> None:
         if len(env_ids) == 0:
             return
-        keys = rng.episode_keys(self.split, self.seed, episodes)
+        keys = self._episode_keys(self.split, self.seed, episodes)
         layout = sample_layout(keys, self.offsets, self.env_cfg)
         st = self.state
         st.pos[env_ids] = layout.starts

@@ -51,12 +51,14 @@ declare -A ARM=(
   [ours_residual_observe]="experiment=ours_residual ppo.observe_base=true"
   [ours_shared_residual_slow]="experiment=ours_residual chain.mode=simultaneous_shared ppo.schedule=fixed ppo.learning_rate=1e-4"
   [ours_shared_residual_state_std]="experiment=ours_residual chain.mode=simultaneous_shared ppo.std=state"
+  [ours_shared_residual_hard]="experiment=ours_residual chain.mode=simultaneous_shared chain.hard_fraction=0.5"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
        simultaneous_independent ours_independent chain_select ours_shared_gru ours_residual ours_shared_residual
        ours_shared_gru_residual ours_shared_residual_bonus
        ours_shared_residual_bonus300 ours_shared_residual_observe ours_residual_observe
-       ours_shared_residual_slow ours_shared_residual_state_std"
+       ours_shared_residual_slow ours_shared_residual_state_std
+       ours_shared_residual_hard"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
@@ -66,6 +68,7 @@ copy_small() {  # the files a reader needs, without checkpoints or recordings
   mkdir -p "$dst/policies" "$dst/eval/ppo" "$dst/eval/apf"
   cp "$src"/{config.yaml,run.json,state.json,train.jsonl} "$dst/"
   cp "$src"/policies/*.pt "$dst/policies/"
+  if [[ -f "$src/hard_episodes.json" ]]; then cp "$src/hard_episodes.json" "$dst/"; fi   # chain.hard_fraction's
   for c in ppo apf; do cp "$src"/eval/$c/{metrics.json,episodes.jsonl} "$dst/eval/$c/"; done
 }
 

@@ -530,6 +530,39 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
                 assert not torch.allclose(out, out[:1].expand_as(out))  # the initial weights still act
 
 
+def test_hard_episodes_are_the_apfs_failures_screened_once_and_every_stage_trains_on_them(tmp_path, monkeypatch):
+    import formation.chain as chain_mod
+    from formation.chain import ChainTrainer
+    from formation.evaluate import run_episodes
+
+    seen = []
+    monkeypatch.setattr(StageRunner, "learn", lambda self, n: seen.append(self.env.sim.state.trees.clone()))
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 200  # the APF fails about half of these short episodes
+    cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = 0, 256, 0
+    cfg.chain.hard_fraction, cfg.chain.hard_screen = 1.0, 12
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    cfg.eval.progress = False
+    ChainTrainer(cfg, tmp_path, progress=False).run()
+    found = json.loads((tmp_path / "hard_episodes.json").read_text())
+    screen = TrainConfig()
+    screen.env = cfg.env
+    screen.eval.split, screen.eval.seed, screen.eval.episodes, screen.eval.progress = "train", found["seed"], 12, False
+    rows = run_episodes(screen, lambda sim: Pilots(sim.num_uavs, APF(screen.apf, screen.env, sim.num_envs,
+                                                                      sim.num_uavs, sim.device)))
+    failed = [r["episode"] for r in rows if not r["success"]]
+    assert found["episodes"] == failed and 0 < len(failed) < 12 and found["screened"] == 12
+    pool = ForestSim(cfg.env, RewardConfig(), len(failed), split="train", seed=found["seed"], auto_reset=False)
+    pool.reset(episodes=torch.tensor(failed))
+    assert len(seen) == 2  # both stages start every env on one of the APF's failures
+    for trees in seen:
+        assert all(any(torch.equal(t, p) for p in pool.state.trees) for t in trees)
+    # a resumed run reads the file, it does not screen again
+    monkeypatch.setattr(chain_mod, "run_episodes", lambda *a, **k: pytest.fail("screened twice"))
+    keys, fraction = ChainTrainer(cfg, tmp_path, progress=False)._hard_pool()
+    assert fraction == 1.0 and len(keys) == len(failed)
+
+
 @pytest.mark.parametrize("rnn", [0, 8])
 def test_a_per_state_std_starts_at_init_std_and_its_policy_file_keeps_the_mean_only(rnn):
     """``ppo.std=state``: the actor outputs a mean and a log std per state. Zeroing a residual start zeroes the

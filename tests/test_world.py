@@ -78,6 +78,48 @@ def test_an_episode_depends_on_split_seed_and_index_only():
     assert not torch.allclose(other_seed.trees, b.trees) and not torch.allclose(train.trees, b.trees)
 
 
+def _episodes_flown(sim: ForestSim, steps: int) -> dict[int, torch.Tensor]:
+    """Trees of every episode the sim starts in ``steps`` steps of hovering, by episode index."""
+    flown = {}
+    for i in range(steps + 1):
+        if i:
+            sim.step(torch.zeros(sim.num_envs, sim.num_uavs, 3))
+        for env_id in (sim.state.step == 0).nonzero().squeeze(-1).tolist():
+            flown[int(sim.state.episode[env_id])] = sim.state.trees[env_id, : sim.env_cfg.num_trees].clone()
+    return flown
+
+
+def test_an_episode_pool_replaces_a_fraction_of_the_stream_the_same_way_at_every_reset():
+    env = EnvConfig(num_uavs=3, max_steps=3)
+    pool_episodes = [5, 17, 40]
+    pool = rng.episode_keys("train", 99, torch.tensor(pool_episodes))
+    pool_trees = _layout(env, pool_episodes, split="train", seed=99)[0].trees
+
+    def flown(fraction: float | None) -> dict[int, torch.Tensor]:
+        sim = ForestSim(env, RewardConfig(), num_envs=4, split="train", seed=3, auto_reset=True)
+        if fraction is not None:
+            sim.set_episode_pool(pool, fraction)
+            sim.reset(episodes=torch.arange(4))
+        return _episodes_flown(sim, 30)  # all four time out every 3 steps: episodes 0 .. 43
+
+    own, none, half, every = flown(None), flown(0.0), flown(0.5), flown(1.0)
+    assert sorted(own) == sorted(half) == list(range(44))
+    assert all(torch.equal(own[k], none[k]) for k in own)
+    from_pool = [k for k in half if any(torch.equal(half[k], t) for t in pool_trees)]
+    assert 10 < len(from_pool) < 34  # about half
+    assert all(torch.equal(half[k], own[k]) for k in half if k not in from_pool)
+    assert all(any(torch.equal(every[k], t) for t in pool_trees) for k in every)
+    assert {k for k in every if torch.equal(every[k], half[k])} >= set(from_pool)  # the same draw picks the same
+    # an explicit reset of an episode index (the start path) flies what an automatic reset (sampled ahead) flew
+    sim = ForestSim(env, RewardConfig(), num_envs=2, split="train", seed=3, auto_reset=False)
+    sim.set_episode_pool(pool, 0.5)
+    sim.reset(episodes=torch.tensor(from_pool[-2:]))
+    for env_id, k in enumerate(from_pool[-2:]):
+        assert torch.equal(sim.state.trees[env_id, : env.num_trees], half[k])
+    with pytest.raises(ValueError, match="at least one episode"):
+        sim.set_episode_pool(pool[:0], 0.5)
+
+
 def test_time_out_success_and_reset_in_place():
     env = EnvConfig(num_uavs=3, max_steps=4)
     sim = ForestSim(env, RewardConfig(), num_envs=3, auto_reset=True)
