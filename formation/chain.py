@@ -393,10 +393,8 @@ class ChainTrainer:
             screen = copy.deepcopy(self.cfg)
             screen.eval.split, screen.eval.seed, screen.eval.episodes = "train", seed, chain.hard_screen
             screen.eval.progress = self.progress
-            apf = lambda sim: Pilots(sim.num_uavs, APF(screen.apf, screen.env, sim.num_envs, sim.num_uavs,  # noqa: E731
-                                                      sim.device))
             started = time.time()
-            rows = run_episodes(screen, apf)
+            rows = run_episodes(screen, make_frozen_pilots(screen, {}))  # no policies: every UAV flies the APF
             failed = [r["episode"] for r in rows if not r["success"]]
             if not failed:
                 raise RunError(f"the APF succeeds in all {len(rows)} screened training episodes: no hard episodes "

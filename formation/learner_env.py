@@ -58,8 +58,8 @@ class LearnerVecEnv(VecEnv):
         seed: seed of the training episode stream (split ``train``).
         compile: the simulator's compile mode.
         sim: a simulator to use instead of a new one.
-        episode_pool: (episode keys, fraction) for :meth:`ForestSim.set_episode_pool`: a fraction of the training
-            episodes flies those episodes (``chain.hard_fraction``); None: the stream's own.
+        episode_pool: (episode keys, fraction) for the new simulator's :meth:`ForestSim.set_episode_pool`: a
+            fraction of the training episodes flies those episodes (``chain.hard_fraction``); None: the stream's own.
     """
 
     def __init__(self, env: EnvConfig, reward: RewardConfig, heuristic: HeuristicConfig, pilots: Pilots,
@@ -71,12 +71,11 @@ class LearnerVecEnv(VecEnv):
         self.env_cfg, self.reward_cfg, self.heuristic_cfg, self.pilots = env, reward, heuristic, pilots
         watched = torch.zeros(env.num_uavs, dtype=torch.bool)
         watched[self.learners] = reward.collision_ends_episode
+        if sim is not None and episode_pool is not None:
+            raise ValueError("episode_pool is for a new simulator: set it on the one given (set_episode_pool)")
         self.sim = sim or ForestSim(env, reward, num_envs, device=device, split="train", seed=seed, watched=watched,
-                                    auto_reset=True, compile=compile)
+                                    auto_reset=True, compile=compile, episode_pool=episode_pool)
         self.sim.watched = watched.to(self.sim.device)
-        if episode_pool is not None:  # (episode keys, fraction): restart every env from the mixed stream
-            self.sim.set_episode_pool(*episode_pool)
-            self.sim.reset()
         self.k = len(self.learners)
         self.num_envs = num_envs * self.k
         self.num_actions = 3

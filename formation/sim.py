@@ -132,11 +132,12 @@ class ForestSim:
         auto_reset: reset finished envs in place with the next episode index (training); otherwise they
             stay finished until :meth:`reset` (evaluation in fixed batches).
         compile: ``off``, ``on`` or ``auto`` for the step (:func:`kernels.sim_step_t`); see :func:`compiled`.
+        episode_pool: (episode keys, fraction) for :meth:`set_episode_pool`, from the first episode on.
     """
 
     def __init__(self, env: EnvConfig, reward: RewardConfig, num_envs: int, device: str | torch.device = "cpu",
                  split: str = "train", seed: int = 0, watched: torch.Tensor | None = None, auto_reset: bool = True,
-                 compile: str = "off"):
+                 compile: str = "off", episode_pool: tuple[torch.Tensor, float] | None = None):
         self.env_cfg, self.reward_cfg = env, reward
         self.num_envs, self.num_uavs = num_envs, env.num_uavs
         self.device = torch.device(device)
@@ -156,6 +157,8 @@ class ForestSim:
                                             phantom=PHANTOM)
         self._pool: tuple[torch.Tensor, float] | None = None
         self._layouts.keys = self._episode_keys
+        if episode_pool is not None:
+            self.set_episode_pool(*episode_pool)
         self._next_episode = 0
         self.state = self._empty_state()
         self.obs = torch.zeros(num_envs, self.num_uavs, self.obs_dim, device=self.device)

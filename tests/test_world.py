@@ -96,10 +96,8 @@ def test_an_episode_pool_replaces_a_fraction_of_the_stream_the_same_way_at_every
     pool_trees = _layout(env, pool_episodes, split="train", seed=99)[0].trees
 
     def flown(fraction: float | None) -> dict[int, torch.Tensor]:
-        sim = ForestSim(env, RewardConfig(), num_envs=4, split="train", seed=3, auto_reset=True)
-        if fraction is not None:
-            sim.set_episode_pool(pool, fraction)
-            sim.reset(episodes=torch.arange(4))
+        sim = ForestSim(env, RewardConfig(), num_envs=4, split="train", seed=3, auto_reset=True,
+                        episode_pool=None if fraction is None else (pool, fraction))
         return _episodes_flown(sim, 30)  # all four time out every 3 steps: episodes 0 .. 43
 
     own, none, half, every = flown(None), flown(0.0), flown(0.5), flown(1.0)
