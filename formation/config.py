@@ -251,6 +251,10 @@ class PPOConfig:
     observe_base: bool = False
     """A residual policy also observes its base's action: 33 + 3 inputs (ours; needs ``residual=apf``). The APF's
     escape mode is memory the 33-dim observation does not hold; its action carries it."""
+    residual_from_step: int = 0
+    """A residual policy's correction is applied from this step of an episode on, in training and evaluation; before
+    it the UAV flies the APF alone (ours; 0 = from the start; needs ``residual=apf``). The APF's trajectory up to
+    that step is then the APF's exactly, so the episodes it finishes sooner stay its own."""
     mixed_precision: bool = False
     """bfloat16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``; ours): faster where the CPU has
     AMX/AVX-512 bf16, rollouts and evaluation stay float32."""
@@ -483,6 +487,12 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
     if ppo.observe_base and ppo.residual == "none":
         raise ConfigError(f"{prefix}.observe_base", "observes the base a residual policy flies on: it needs "
                           f"{prefix}.residual=apf")
+    if ppo.residual_from_step < 0:
+        raise ConfigError(f"{prefix}.residual_from_step", f"must be zero (from the start) or a step, got "
+                          f"{ppo.residual_from_step}")
+    if ppo.residual_from_step > 0 and ppo.residual == "none":
+        raise ConfigError(f"{prefix}.residual_from_step", "delays the correction a residual policy adds to its base: "
+                          f"it needs {prefix}.residual=apf")
     _choice(f"{prefix}.activation", ppo.activation, ("relu", "elu", "tanh", "selu", "leaky_relu", "gelu"))
 
 
@@ -527,6 +537,9 @@ def validate(cfg: Config) -> None:
     validate_sim(cfg.sim)
     if isinstance(getattr(cfg, "ppo", None), PPOConfig):
         validate_ppo(cfg.ppo)
+        if cfg.ppo.residual_from_step >= cfg.env.max_steps:
+            raise ConfigError("ppo.residual_from_step", f"must be below env.max_steps ({cfg.env.max_steps}): from "
+                              f"step {cfg.ppo.residual_from_step} on no episode is left to correct")
     if isinstance(getattr(cfg, "chain", None), ChainConfig):
         validate_chain(cfg.chain, cfg.env.num_uavs)
         if cfg.ppo.rnn_hidden_dim > 0 and cfg.chain.imitation_steps > 0:

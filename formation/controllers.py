@@ -52,12 +52,18 @@ class Pilots:
     appends it to the simulator's observation. The base is then asked once per simulator state (a new
     ``sim.obs``, or a :meth:`reset`) and its answer and the observation built from it are kept, so what a policy
     observed is what the UAV flies on, however often the state is observed.
+
+    With ``base_from_step`` T > 0 (``ppo.residual_from_step``) the additions to the base count only from step T of
+    each episode on; before it every UAV flies the base alone.
     """
 
     def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None,
-                 observe_base: bool = False):
+                 observe_base: bool = False, base_from_step: int = 0):
         if observe_base and base is None:
             raise ValueError("observe_base needs a base controller")
+        if base_from_step and base is None:
+            raise ValueError("base_from_step needs a base controller")
+        self.base_from_step = base_from_step
         self.num_uavs = num_uavs
         self.assignment: list[Controller | None] = [default] * num_uavs
         self.base = base
@@ -104,7 +110,11 @@ class Pilots:
             if external is None:
                 raise ValueError(f"UAVs {ext} are flown externally but no actions were given")
             actions[:, ext] = external.to(actions.dtype)
-        return actions if self.base is None else actions + self.base_actions(sim)
+        if self.base is None:
+            return actions
+        if self.base_from_step:
+            actions = actions * (sim.state.step >= self.base_from_step).view(-1, 1, 1)
+        return actions + self.base_actions(sim)
 
     def base_actions(self, sim: ForestSim) -> torch.Tensor:
         """The base controller's actions (E, N, 3); with ``observe_base`` kept for the current state."""

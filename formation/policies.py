@@ -95,6 +95,8 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
         raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {seen}")
     if got_act != action_dim:
         raise PolicyError(f"policy file {path} outputs {got_act} actions, the task takes {action_dim}")
+    if policy.get("residual_from_step") and policy.get("base") is None:
+        raise PolicyError(f"policy file {path} delays a correction to a base controller but records none")
     if policy.get("base") not in (None, "apf"):
         raise PolicyError(f"policy file {path} flies on an unknown base controller {policy['base']!r}")
     trained_with = policy.get("num_uavs")

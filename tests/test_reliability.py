@@ -319,6 +319,11 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["experiment=ours_imitation", "ppo.rnn_hidden_dim=32"], "chain.imitation_steps: fits a feed-forward actor"),
     (["ppo.residual=pid"], "ppo.residual=pid: unknown value 'pid'; choose one of none, apf"),
     (["ppo.observe_base=true"], "observes the base a residual policy flies on: it needs ppo.residual=apf"),
+    (["ppo.residual_from_step=100"], "ppo.residual_from_step=100: delays the correction a residual policy adds to its "
+                                     "base: it needs ppo.residual=apf"),
+    (["experiment=ours_residual", "ppo.residual_from_step=500"],
+     "ppo.residual_from_step=500: must be below env.max_steps"),
+    (["experiment=ours_residual", "ppo.residual_from_step=-1"], "ppo.residual_from_step=-1: must be zero"),
     (["ppo.std=wide"], "ppo.std=wide: unknown value 'wide'; choose one of axis, state"),
     (["experiment=ours_imitation", "ppo.residual=apf"], "chain.imitation_steps: fits an actor to the APF"),
 ])

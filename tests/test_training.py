@@ -417,6 +417,25 @@ def test_observing_pilots_ask_the_base_once_per_state_and_show_its_action():
         Pilots(3, base, observe_base=True)
 
 
+def test_delayed_residual_pilots_fly_the_base_alone_before_the_step_in_each_env():
+    from formation.controllers import Hover
+
+    sim = ForestSim(EnvConfig(num_uavs=3), RewardConfig(), 4)
+    base = _Counting(0.1)
+    pilots = Pilots(3, base, base=base, base_from_step=2).assign(1, None).assign(2, Hover())
+    external = torch.full((4, 1, 3), 0.05)
+    for _ in range(2):
+        actions = pilots.actions(sim, external)
+        torch.testing.assert_close(actions, torch.full((4, 3, 3), 0.1))  # steps 0 and 1: the base alone
+        sim.step(actions)
+    sim.reset(torch.tensor([1]))  # env 1 starts again at step 0, the others are at step 2
+    actions = pilots.actions(sim, external)
+    torch.testing.assert_close(actions[:, 1], torch.tensor([0.15, 0.1, 0.15, 0.15]).view(4, 1).expand(4, 3))
+    torch.testing.assert_close(actions[:, [0, 2]], torch.full((4, 2, 3), 0.1))
+    with pytest.raises(ValueError, match="needs a base"):
+        Pilots(3, base, base_from_step=2)
+
+
 def test_frozen_policies_that_observe_their_base_take_it_after_the_observation(tmp_path):
     from formation.policies import PolicyError
 
@@ -448,7 +467,7 @@ def test_frozen_policies_that_observe_their_base_take_it_after_the_observation(t
 
 def test_zero_residual_policies_fly_the_apfs_episodes_exactly_and_bases_do_not_mix():
     from formation.chain import make_frozen_pilots, zero_last_layer
-    from formation.evaluate import run_episodes
+    from formation.evaluate import EpisodeHook, run_episodes
     from formation.policies import PolicyError
 
     cfg = TrainConfig()
@@ -472,6 +491,29 @@ def test_zero_residual_policies_fly_the_apfs_episodes_exactly_and_bases_do_not_m
     assert run_episodes(cfg, make_frozen_pilots(cfg, {u: observing for u in range(3)})) == apf
     with pytest.raises(PolicyError, match="some policies observe"):
         make_frozen_pilots(cfg, {0: policy, 1: observing})
+    # a correction that counts only from step T flies the APF's episodes up to T, and differs after it
+    torch.manual_seed(1)
+    acting = policy_from_actor(make_actor(33, True), "relu") | {"base": "apf"}
+    early = run_episodes(cfg, make_frozen_pilots(cfg, {u: acting for u in range(3)}))
+    assert early != apf
+    late = {u: acting | {"residual_from_step": 80} for u in range(3)}  # at the time-out: never acts
+    assert run_episodes(cfg, make_frozen_pilots(cfg, late)) == apf
+
+    class Track(EpisodeHook):
+        def start_batch(self, sim, pilots):
+            self.pos = []
+
+        def after_step(self, sim, result, live):
+            self.pos.append(sim.state.pos.clone())
+
+    flown = {}
+    for name, policies in (("apf", {}), ("delayed", {u: acting | {"residual_from_step": 40} for u in range(3)})):
+        flown[name] = Track()
+        run_episodes(cfg, make_frozen_pilots(cfg, policies), flown[name])
+    for step, (a, d) in enumerate(zip(flown["apf"].pos, flown["delayed"].pos, strict=True)):
+        assert torch.equal(a, d) == (step < 40)  # step k's positions come from the action taken at state k
+    with pytest.raises(PolicyError, match="start their corrections at different steps"):
+        make_frozen_pilots(cfg, {0: acting, 1: late[1]})
 
 
 _NO_INFO = {"collect_time": 0.0, "learn_time": 0.0, "action_std": torch.ones(1)}
@@ -490,15 +532,17 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
     number of updates it had (zeroed at its first stage only, not when a refinement continues it)."""
     from formation.chain import ChainTrainer, IndependentLearners
 
-    bases, updates = [], []
+    bases, updates, gates = [], [], []
 
     def learn(self, n):
         bases.append(self.env.pilots.base)
+        gates.append(self.env.pilots.base_from_step)
         updates.append(-1 if self.env.k > 1 else self.env.learners[0])
         _bump(self.alg.actor)
 
     def iteration(self):
         bases.append(self.venv.pilots.base)
+        gates.append(self.venv.pilots.base_from_step)
         updates.append(-2)
         for runner in self.runners:
             _bump(runner.alg.actor)
@@ -510,18 +554,22 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
     cfg.env.num_uavs, cfg.env.max_steps = 2, 30
     cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 1, 256, 0
     cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
-    for residual, observe, std in (("apf", False, "axis"), ("apf", True, "axis"), ("apf", False, "state"),
-                                   ("none", False, "axis")):
+    for residual, observe, std, from_step in (("apf", False, "axis", 0), ("apf", True, "axis", 0),
+                                              ("apf", False, "state", 0), ("apf", False, "axis", 5),
+                                              ("none", False, "axis", 0)):
         cfg.ppo.residual, cfg.ppo.observe_base, cfg.ppo.std = residual, observe, std
-        bases.clear(), updates.clear()
-        trainer = ChainTrainer(cfg, tmp_path / f"{residual}{observe}{std}", progress=False)
+        cfg.ppo.residual_from_step = from_step
+        bases.clear(), updates.clear(), gates.clear()
+        trainer = ChainTrainer(cfg, tmp_path / f"{residual}{observe}{std}{from_step}", progress=False)
         trainer.run()
         policies = trainer.policies()
         assert set(policies) == {0, 1} and len(updates) >= 4
         assert all((b is not None) == (residual == "apf") for b in bases)  # the learners fly on the APF
+        assert set(gates) == {from_step}  # from the step asked for
         for u, p in policies.items():
             assert p.get("base") == (None if residual == "none" else "apf")
             assert bool(p.get("observe_base")) == observe
+            assert p.get("residual_from_step", 0) == from_step
             out = policy_forward(p, torch.randn(32, 36 if observe else 33))
             if residual == "apf":
                 had = sum(1 for x in updates if x in (u, -1, -2))

@@ -41,6 +41,9 @@ rnn_hidden_dim: 0
 residual: none
 # a residual policy also observes its base's action (33 + 3 inputs), bool (ours: off)
 observe_base: false
+# a residual policy's correction counts from this step of each episode on, before it the APF flies alone, steps
+# (ours: 0, from the start)
+residual_from_step: 0
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
 # parallel envs of the learner, count (ours: 256, so a 1 M stage gets 163 updates instead of 41)

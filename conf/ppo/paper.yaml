@@ -41,6 +41,9 @@ rnn_hidden_dim: 0
 residual: none
 # a residual policy also observes its base's action (33 + 3 inputs), bool (paper: off, the 33-dim observation)
 observe_base: false
+# a residual policy's correction counts from this step of each episode on, before it the APF flies alone, steps
+# (paper: 0, no base)
+residual_from_step: 0
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
 # parallel envs of the learner, count (ours)
