@@ -2,6 +2,7 @@
 
     python benchmarks/train_throughput.py [--envs 256 1024 4096] [--iterations 6] [--threads 2] [--compile auto]
                                           [--mixed-precision off on] [--gather once rsl]
+                                          [--apf compiled eager]
 
 For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env,
 5 epochs, 4 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into
@@ -9,7 +10,8 @@ simulation, teammate inference (APF or the batched frozen policies), the learner
 bookkeeping, and the PPO update. ``--mixed-precision off on`` measures both settings of ``ppo.mixed_precision``
 (bfloat16 autocast in the PPO update); ``--gather once rsl`` measures our mini-batches gathered once per update
 (:func:`formation.chain.gather_once_mini_batches`, the default) against rsl-rl's own generator, which gathers them
-again every epoch (the same batches). Prints a markdown table.
+again every epoch (the same batches); ``--apf compiled eager`` measures the APF compiled with the step (what
+training does, :func:`formation.apf.apf_velocity`) against the eager APF. Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -36,14 +38,14 @@ from formation.policies import FrozenPolicies, policy_from_actor  # noqa: E402
 
 
 def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False,
-            gather: str = "once") -> dict:
+            gather: str = "once", apf: str = "compiled") -> dict:
     cfg = TrainConfig()
     cfg.ppo.num_envs = num_envs
     cfg.ppo.mixed_precision = mixed_precision
     device = torch.device("cpu")
     n = cfg.env.num_uavs
     learner = 4
-    pilots = Pilots(n, APF(cfg.apf, cfg.env, num_envs, n, device))
+    pilots = Pilots(n, APF(cfg.apf, cfg.env, num_envs, n, device, compile=compile_mode if apf == "compiled" else "off"))
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots.assign(learner, None), num_envs, device=device,
                          compile=compile_mode)
     runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, "cpu")
@@ -87,22 +89,26 @@ def main() -> None:
                         help="ppo.mixed_precision settings to measure")
     parser.add_argument("--gather", nargs="+", default=["once"], choices=["once", "rsl"],
                         help="mini-batch gathering: ours once per update, or rsl-rl's once per epoch")
+    parser.add_argument("--apf", nargs="+", default=["compiled"], choices=["compiled", "eager"],
+                        help="the APF compiled like the step (training's default) or eager")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# train throughput: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"{args.threads} threads, compile={args.compile}, 1 learner + 8 teammates, 24 steps/env, 5x4 updates")
-    print("| num_envs | teammates | gather | mixed precision | learner samples/s | sim % | teammates % "
+    print("| num_envs | teammates | APF | gather | mixed precision | learner samples/s | sim % | teammates % "
           "| learner act % | PPO update % | PPO update, s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for num_envs in args.envs:
         for teammates in ("apf", "policies"):
-            for gather in args.gather:
-                for mixed in args.mixed_precision:
-                    m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on", gather)
-                    share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
-                    print(f"| {num_envs} | {'APF' if teammates == 'apf' else '8 frozen policies'} | {gather} | "
-                          f"{mixed} | {m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
-                          f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
+            for apf in args.apf if teammates == "apf" else args.apf[:1]:  # frozen teammates fly no APF
+                for gather in args.gather:
+                    for mixed in args.mixed_precision:
+                        m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on", gather, apf)
+                        share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
+                        kind = "APF" if teammates == "apf" else "8 frozen policies"
+                        print(f"| {num_envs} | {kind} | {apf if teammates == 'apf' else '-'} | {gather} | {mixed} | "
+                              f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
+                              f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from formation.config import APFConfig, EnvConfig
-from formation.sim import ForestSim
+from formation.sim import ForestSim, compiled
 
 
 class APF:
@@ -34,7 +34,10 @@ class APF:
 
     name = "apf"
 
-    def __init__(self, cfg: APFConfig, env: EnvConfig, num_envs: int, num_uavs: int, device: torch.device):
+    def __init__(self, cfg: APFConfig, env: EnvConfig, num_envs: int, num_uavs: int, device: torch.device,
+                 compile: str = "off"):
+        """``compile``: ``off`` (eager), ``on`` or ``auto``: :meth:`act` compiled by torch.compile as the simulator's
+        step is (:func:`formation.sim.compiled`; training follows ``sim.compile``, evaluations stay eager)."""
         self.cfg, self.env = cfg, env
         e, n, w = num_envs, num_uavs, cfg.escape_window
         self.history = torch.zeros(e, n, w, device=device)
@@ -42,6 +45,7 @@ class APF:
         self.escape_sign = torch.zeros(e, n, device=device)
         self.escape_from = torch.zeros(e, n, device=device)
         self.not_self = 1.0 - torch.eye(num_uavs, device=device)
+        self._act = compiled(self._velocity, compile)
 
     def reset(self, env_ids: torch.Tensor) -> None:
         self.history[env_ids] = 0.0
@@ -50,6 +54,9 @@ class APF:
         self.escape_from[env_ids] = 0.0
 
     def act(self, sim: ForestSim) -> torch.Tensor:
+        return self._act(sim)
+
+    def _velocity(self, sim: ForestSim) -> torch.Tensor:
         cfg, st = self.cfg, sim.state
         # the state's fields are views of env-last memory (sim.SimState): reductions over the last axis of a
         # contiguous copy keep the float results of the env-first layout

@@ -272,7 +272,7 @@ class ChainTrainer:
     def _pilots(self, sim_envs: int, learners: list[int]) -> Pilots:
         cfg = self.cfg
         n = cfg.env.num_uavs
-        apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device)
+        apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device, compile=cfg.sim.compile)
         pilots = Pilots(n, apf, base=apf if self.residual else None, observe_base=self.observe_base,
                         base_from_step=self.base_from_step)
         frozen = {u: p for u, p in self.policies().items() if u not in learners}
@@ -450,7 +450,8 @@ class ChainTrainer:
         stage_dir = self.run_dir / "stages" / stage.name
         stage_dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
-        base = APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device) if self.residual else None
+        base = (APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device, compile=cfg.sim.compile) if self.residual
+                else None)
         pilots = Pilots(n, None, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step)
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
                              seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
@@ -734,7 +735,7 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[Fore
     from_step = int(agreed("residual_from_step", "the policies start their corrections at different steps") or 0)
 
     def build(sim: ForestSim) -> Pilots:
-        apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device)
+        apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device, compile=sim.compile)
         pilots = Pilots(sim.num_uavs, apf, base=apf if residual else None, observe_base=observe,
                         base_from_step=from_step)
         if policies:

@@ -91,7 +91,8 @@ def pilots_for(cfg: Config, controller: str, run_dir: Path | None = None) -> Pil
             raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
         return make_frozen_pilots(cfg, run_policies(run_dir, cfg))
     if controller == "apf":
-        return lambda sim: Pilots(sim.num_uavs, APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device))
+        return lambda sim: Pilots(sim.num_uavs, APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device,
+                                                    compile=sim.compile))
     if controller == "hover":
         return lambda sim: Pilots(sim.num_uavs, Hover())
     raise ConfigError("controller", f"{controller!r} is not available in this build")

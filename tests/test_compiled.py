@@ -49,3 +49,24 @@ def test_auto_falls_back_to_eager_when_compiled_code_fails(monkeypatch):
     assert torch.equal(double(torch.ones(2)), torch.full((2,), 2.0))
     with pytest.raises(RuntimeError):
         sim_module.compiled(lambda x: 2 * x, "on")(torch.ones(2))
+
+
+def test_compiled_apf_matches_eager_on_the_same_states():
+    """The APF compiled with the step (training, ``sim.compile``) gives the eager APF's velocities and memory on
+    the same states, through escapes (triggers, ends, re-triggers)."""
+    from formation.apf import APF
+    from formation.config import APFConfig
+
+    env, cfg = EnvConfig(), APFConfig()
+    sim = ForestSim(env, RewardConfig(), num_envs=16, seed=3, compile="off", auto_reset=False)
+    eager, fast = (APF(cfg, env, 16, env.num_uavs, sim.device, compile=mode) for mode in ("off", "on"))
+    escapes = 0
+    for _ in range(60):
+        a, b = eager.act(sim), fast.act(sim)
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+        for name in ("history", "escape_sign", "escape_from"):
+            torch.testing.assert_close(getattr(fast, name), getattr(eager, name), rtol=1e-5, atol=1e-5, msg=name)
+        assert torch.equal(fast.escape_left, eager.escape_left)
+        escapes += int((eager.escape_left > 0).sum())
+        sim.step(a)
+    assert escapes > 0, "no UAV escaped: the escape path was not compared"
