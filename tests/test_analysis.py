@@ -311,3 +311,22 @@ def test_newcombe_intervals():
     assert -1 <= stats.newcombe_paired(0, 0, 10, 0)[1] and stats.newcombe_paired(10, 0, 0, 0)[0] == 0
     d, lo, hi = stats.welch([1.0, 2.0, 3.0], [2.0, 3.0, 4.0])
     assert d == -1 and lo < -1 < hi
+
+
+def test_trade_counts_kept_and_rescued_episodes_after_a_step():
+    import pandas as pd
+
+    def table(success, steps):
+        return pd.DataFrame({"split": "eval", "eval_seed": 2, "episode": range(len(steps)), "success": success,
+                             "steps": steps, "collision": ["none"] * len(steps)})
+
+    base = table([True, True, True, False, False], [100, 350, 400, 500, 500])
+    late = table([True, False, True, True, False], [100, 500, 380, 450, 500])
+    assert stats.trade(late, base) == {"episodes": 5, "base_successes": 3, "kept": 2, "base_failures": 2,
+                                       "rescued": 1, "same_before": True}
+    out = stats.trade(late, base, after_step=300)
+    assert out["episodes"] == 4 and out["kept"] == 1 and out["rescued"] == 1 and out["same_before"]
+    early_change = table([True, False, True, True, False], [90, 500, 380, 450, 500])
+    assert not stats.trade(early_change, base, after_step=300)["same_before"]
+    with pytest.raises(ValueError, match="same episodes"):
+        stats.trade(late.iloc[:3], base)
