@@ -113,9 +113,13 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
 
 def distribution_cfg(ppo: PPOConfig) -> dict:
     """rsl-rl's action distribution for ``ppo.std``: one learned std per axis, or a log std output per state
-    (its std head starts at zero weights and ``log(init_std)`` bias: ``init_std`` in every state)."""
+    (its std head starts at zero weights and ``log(init_std)`` bias: ``init_std`` in every state); with
+    ``ppo.noise_correlation`` the per-axis Gaussian whose rollout noise is correlated in time."""
     if ppo.std == "state":
         return {"class_name": "HeteroscedasticGaussianDistribution", "init_std": ppo.init_std, "std_type": "log"}
+    if ppo.noise_correlation > 0:
+        return {"class_name": "formation.noise:CorrelatedGaussianDistribution", "init_std": ppo.init_std,
+                "correlation": ppo.noise_correlation}
     return {"class_name": "GaussianDistribution", "init_std": ppo.init_std}
 
 

@@ -240,6 +240,10 @@ class PPOConfig:
     """Exploration std: axis (the paper's and rsl-rl's default: one learned std per action axis, the same in
     every state) or state (ours: the actor also outputs a log std per state, rsl-rl's
     ``HeteroscedasticGaussianDistribution``, so it can explore more where it is stuck)."""
+    noise_correlation: float = 0.0
+    """Correlation of the exploration noise from one rollout step to the next, in [0, 1) (ours; 0 = independent
+    per step, the paper's and rsl-rl's): an AR(1) process with the same N(mean, std) per step, so a deviation lasts
+    about 1 / (1 - rho) steps (``formation.noise.CorrelatedGaussianDistribution``; needs ``std=axis``)."""
     obs_normalization: bool = False
     """Empirical observation normalisation (ours)."""
     rnn_hidden_dim: int = 0
@@ -487,6 +491,11 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
     if ppo.observe_base and ppo.residual == "none":
         raise ConfigError(f"{prefix}.observe_base", "observes the base a residual policy flies on: it needs "
                           f"{prefix}.residual=apf")
+    if not 0.0 <= ppo.noise_correlation < 1.0:
+        raise ConfigError(f"{prefix}.noise_correlation", f"must be in [0, 1), got {ppo.noise_correlation}")
+    if ppo.noise_correlation > 0 and ppo.std != "axis":
+        raise ConfigError(f"{prefix}.noise_correlation", f"correlates the noise of one std per axis: it needs "
+                          f"{prefix}.std=axis")
     if ppo.residual_from_step < 0:
         raise ConfigError(f"{prefix}.residual_from_step", f"must be zero (from the start) or a step, got "
                           f"{ppo.residual_from_step}")

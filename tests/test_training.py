@@ -667,3 +667,49 @@ def test_evaluating_a_residual_run_uses_the_apf_it_was_trained_on(tmp_path):
     trained.ppo.residual = "apf"
     (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(trained)))
     assert run_env(tmp_path, Config(), ["apf.escape_steps=3"]).apf.escape_steps == 3
+
+
+def test_correlated_noise_keeps_rsl_rls_gaussian_and_correlates_rollout_samples_only():
+    """``ppo.noise_correlation``: rollout samples (under inference mode) follow an AR(1) process of the same
+    N(mean, std); the update's samples are independent, and the log-probabilities are the Gaussian's."""
+    from formation.noise import CorrelatedGaussianDistribution
+
+    torch.manual_seed(0)
+    ppo = PPOConfig(noise_correlation=0.9, init_std=0.5)
+    cfg = train_cfg_dict(ppo)["actor"]
+    cfg.pop("class_name")
+    obs = TensorDict({"policy": torch.randn(4096, 33)}, batch_size=[4096])
+    actor = MLPModel(obs, {"actor": ["policy"]}, "actor", 3, **cfg)
+    assert isinstance(actor.distribution, CorrelatedGaussianDistribution)
+
+    def noise(mode):
+        with mode():
+            out = [actor(obs, stochastic_output=True).detach() for _ in range(40)]
+            mean = actor(obs).detach()
+        return torch.stack([(a - mean) / 0.5 for a in out])
+
+    rollout = noise(torch.inference_mode)
+    assert abs(float(rollout.std()) - 1.0) < 0.03  # each step still N(mean, std)
+    lag1 = float((rollout[1:] * rollout[:-1]).mean())
+    assert abs(lag1 - 0.9) < 0.03
+    update = noise(torch.enable_grad)
+    assert abs(float((update[1:] * update[:-1]).mean())) < 0.03
+    with torch.inference_mode():
+        actions = actor(obs, stochastic_output=True)
+        expected = torch.distributions.Normal(actor.output_mean, actor.output_std).log_prob(actions).sum(-1)
+        torch.testing.assert_close(actor.get_output_log_prob(actions), expected)
+    with pytest.raises(ValueError, match="correlation must be in"):
+        CorrelatedGaussianDistribution(3, correlation=1.0)
+
+
+def test_a_stage_trains_with_correlated_noise():
+    env = EnvConfig(num_uavs=3, max_steps=20)
+    pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
+    ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=3, num_learning_epochs=2,
+                    noise_correlation=0.95)
+    runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+    before = [p.detach().clone() for p in runner.alg.actor.parameters()]
+    runner.learn(2)
+    assert any(not torch.equal(b, p) for b, p in zip(before, runner.alg.actor.parameters(), strict=True))
+    assert runner.alg.actor.distribution._noise.shape == (16, 3)  # the rollouts' process, one row per env

@@ -33,6 +33,8 @@ activation: relu
 init_std: 0.3
 # exploration std: axis (one learned std per action axis) | state (the actor outputs a log std per state) (ours: axis)
 std: axis
+# correlation of the exploration noise from one rollout step to the next, in [0, 1) (ours: 0)
+noise_correlation: 0.0
 # empirical observation normalisation, bool (ours: on)
 obs_normalization: true
 # GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)

@@ -33,6 +33,8 @@ activation: relu
 init_std: 1.0
 # exploration std: axis (one learned std per action axis) | state (the actor outputs a log std per state) (paper: a Gaussian policy; rsl-rl's default, axis)
 std: axis
+# correlation of the exploration noise from one rollout step to the next, in [0, 1) (paper: 0, independent per step)
+noise_correlation: 0.0
 # empirical observation normalisation, bool (ours)
 obs_normalization: false
 # GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)

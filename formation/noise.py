@@ -1,0 +1,40 @@
+"""Exploration noise correlated in time, for rsl-rl's PPO (``ppo.noise_correlation``, ours)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from rsl_rl.modules.distribution import GaussianDistribution
+
+
+class CorrelatedGaussianDistribution(GaussianDistribution):
+    """rsl-rl's Gaussian policy (one learned std per axis) whose rollout samples are ``mean + std * e_t`` with
+    ``e_t = rho e_(t-1) + sqrt(1 - rho^2) z_t``, z_t ~ N(0, I): an AR(1) process per env and axis, each e_t still
+    N(0, I), so an action keeps rsl-rl's density N(mean, std) and PPO's log-probabilities, KL and entropy are
+    rsl-rl's unchanged. A deviation then lasts about 1 / (1 - rho) steps instead of one, long enough to carry a UAV
+    off the APF's path (a detour) rather than jitter around it.
+
+    Only sampling in rollouts (under ``torch.inference_mode``, where rsl-rl collects) follows the process;
+    samples drawn with gradients enabled (the update's) are independent, as rsl-rl's. The process restarts from
+    N(0, I) when the batch of envs changes shape; it is not reset at episode ends (it is stationary).
+    """
+
+    def __init__(self, output_dim: int, init_std: float = 1.0, correlation: float = 0.0, **kwargs):
+        super().__init__(output_dim, init_std=init_std, **kwargs)
+        if not 0.0 <= correlation < 1.0:
+            raise ValueError(f"correlation must be in [0, 1), got {correlation}")
+        self.correlation = correlation
+        self._noise: torch.Tensor | None = None
+
+    def sample(self) -> torch.Tensor:
+        mean, std = self._distribution.mean, self._distribution.stddev  # type: ignore[union-attr]
+        if not torch.is_inference_mode_enabled():
+            return super().sample()
+        fresh = torch.randn_like(mean)
+        if self._noise is None or self._noise.shape != mean.shape:
+            self._noise = fresh
+        else:
+            rho = self.correlation
+            self._noise = rho * self._noise + math.sqrt(1.0 - rho * rho) * fresh
+        return mean + std * self._noise
