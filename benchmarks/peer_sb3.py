@@ -76,7 +76,8 @@ def train_ours(cfg: TrainConfig, iterations: int, compile_mode: str) -> tuple[di
     """rsl-rl PPO for ``iterations`` updates of ``num_envs x num_steps_per_env`` samples; (policy, timing)."""
     n, num_envs = cfg.env.num_uavs, cfg.ppo.num_envs
     torch.manual_seed(cfg.seed)
-    pilots = Pilots(n, APF(cfg.apf, cfg.env, num_envs, n, torch.device("cpu"))).assign(LEARNER, None)
+    apf = APF(cfg.apf, cfg.env, num_envs, n, torch.device("cpu"), compile=compile_mode)  # compiled as in training
+    pilots = Pilots(n, apf).assign(LEARNER, None)
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, num_envs, seed=cfg.seed, compile=compile_mode)
     started = time.perf_counter()
     with torch.inference_mode():  # warm-up: the compile of the step (rsl-rl steps under inference mode too)

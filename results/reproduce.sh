@@ -52,13 +52,17 @@ declare -A ARM=(
   [ours_shared_residual_slow]="experiment=ours_residual chain.mode=simultaneous_shared ppo.schedule=fixed ppo.learning_rate=1e-4"
   [ours_shared_residual_state_std]="experiment=ours_residual chain.mode=simultaneous_shared ppo.std=state"
   [ours_shared_residual_hard]="experiment=ours_residual chain.mode=simultaneous_shared chain.hard_fraction=0.5"
+  [ours_shared_residual_late]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300"
+  [ours_shared_residual_correlated]="experiment=ours_residual chain.mode=simultaneous_shared ppo.noise_correlation=0.95"
+  [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
        simultaneous_independent ours_independent chain_select ours_shared_gru ours_residual ours_shared_residual
        ours_shared_gru_residual ours_shared_residual_bonus
        ours_shared_residual_bonus300 ours_shared_residual_observe ours_residual_observe
        ours_shared_residual_slow ours_shared_residual_state_std
-       ours_shared_residual_hard"
+       ours_shared_residual_hard ours_shared_residual_late ours_shared_residual_late_hard
+       ours_shared_residual_correlated"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
