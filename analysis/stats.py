@@ -283,14 +283,14 @@ def on_common_successes(a: pd.DataFrame, b: pd.DataFrame, confidence: float = 0.
 def trade(a: pd.DataFrame, b: pd.DataFrame, after_step: int = 0) -> dict:
     """What controller ``a`` does with base ``b``'s episodes (paired ``episodes.jsonl`` tables): of the episodes
     ``b`` completes, how many ``a`` keeps; of those it fails, how many ``a`` rescues. With ``after_step`` T, only
-    the episodes ``b`` still flies after step T count (its failures, and its successes that took over T steps);
+    the episodes ``b`` still flies after step T count (those that last over T steps, whatever their end);
     ``same_before`` then says whether ``a``'s rows equal ``b``'s on all the others (success, steps, collision),
     as they must for a controller that flies ``b`` alone up to T (``ppo.residual_from_step``)."""
     both = pair_episodes(a, b, ("success", "steps", "collision"))
     if both is None:
         raise ValueError("the two evaluations did not fly the same episodes")
     ok_a, ok_b = both["success_a"].astype(bool), both["success_b"].astype(bool)
-    live = ~ok_b | (both["steps_b"] > after_step)
+    live = both["steps_b"] > after_step
     early = both[~live]
     same = all((early[f"{c}_a"] == early[f"{c}_b"]).all() for c in ("success", "steps", "collision"))
     return {"episodes": int(live.sum()), "base_successes": int((ok_b & live).sum()),

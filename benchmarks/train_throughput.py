@@ -11,7 +11,7 @@ bookkeeping, and the PPO update. ``--mixed-precision off on`` measures both sett
 (bfloat16 autocast in the PPO update); ``--gather once rsl`` measures our mini-batches gathered once per update
 (:func:`formation.chain.gather_once_mini_batches`, the default) against rsl-rl's own generator, which gathers them
 again every epoch (the same batches); ``--apf compiled eager`` measures the APF compiled with the step (what
-training does, :func:`formation.apf.apf_velocity`) against the eager APF. Prints a markdown table.
+training does, ``APF(compile=...)``) against the eager APF. Prints a markdown table.
 """
 
 from __future__ import annotations

@@ -113,7 +113,7 @@ class Pilots:
         if self.base is None:
             return actions
         if self.base_from_step:
-            actions = actions * (sim.state.step >= self.base_from_step).view(-1, 1, 1)
+            actions = torch.where((sim.state.step >= self.base_from_step).view(-1, 1, 1), actions, 0.0)
         return actions + self.base_actions(sim)
 
     def base_actions(self, sim: ForestSim) -> torch.Tensor:

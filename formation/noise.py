@@ -11,9 +11,11 @@ from rsl_rl.modules.distribution import GaussianDistribution
 class CorrelatedGaussianDistribution(GaussianDistribution):
     """rsl-rl's Gaussian policy (one learned std per axis) whose rollout samples are ``mean + std * e_t`` with
     ``e_t = rho e_(t-1) + sqrt(1 - rho^2) z_t``, z_t ~ N(0, I): an AR(1) process per env and axis, each e_t still
-    N(0, I), so an action keeps rsl-rl's density N(mean, std) and PPO's log-probabilities, KL and entropy are
-    rsl-rl's unchanged. A deviation then lasts about 1 / (1 - rho) steps instead of one, long enough to carry a UAV
-    off the APF's path (a detour) rather than jitter around it.
+    N(0, I), so each action's marginal density is rsl-rl's N(mean, std), and PPO's log-probabilities, KL and
+    entropy are computed as rsl-rl computes them. Given the previous step's noise the draw is N(mean + std rho
+    e_(t-1), std^2 (1 - rho^2)), so PPO's ratio against the marginal is an approximation of the behaviour policy's
+    (as with state-dependent exploration noise held over several steps). A deviation lasts about 1 / (1 - rho)
+    steps instead of one, long enough to carry a UAV off the APF's path (a detour) rather than jitter around it.
 
     Only sampling in rollouts (under ``torch.inference_mode``, where rsl-rl collects) follows the process;
     samples drawn with gradients enabled (the update's) are independent, as rsl-rl's. The process restarts from

@@ -153,7 +153,7 @@ class ForestSim:
         self._obs_params = kernels.ObsParams(env.obs_trees, self.select, env.sense_radius, env.normalize_dir)
         # one graph for dynamics + rewards, episode bookkeeping, resets and observation (reset() observes eager)
         self.compile = compile
-        """The step's compile mode; controllers built for this simulator (the APF) follow it."""
+        """The step's compile mode; the APFs the chain and the evaluation build for this simulator follow it."""
         self._step_t = compiled(kernels.sim_step_t, compile)
         self._layouts = kernels.LayoutQueue(self.offsets, env, self.num_tree_slots, ahead=max(256, min(num_envs, 1024)),
                                             phantom=PHANTOM)

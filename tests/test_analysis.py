@@ -320,13 +320,14 @@ def test_trade_counts_kept_and_rescued_episodes_after_a_step():
         return pd.DataFrame({"split": "eval", "eval_seed": 2, "episode": range(len(steps)), "success": success,
                              "steps": steps, "collision": ["none"] * len(steps)})
 
-    base = table([True, True, True, False, False], [100, 350, 400, 500, 500])
-    late = table([True, False, True, True, False], [100, 500, 380, 450, 500])
-    assert stats.trade(late, base) == {"episodes": 5, "base_successes": 3, "kept": 2, "base_failures": 2,
+    base = table([True, True, True, False, False, False], [100, 350, 400, 500, 500, 120])
+    late = table([True, False, True, True, False, False], [100, 500, 380, 450, 500, 120])
+    assert stats.trade(late, base) == {"episodes": 6, "base_successes": 3, "kept": 2, "base_failures": 3,
                                        "rescued": 1, "same_before": True}
-    out = stats.trade(late, base, after_step=300)
-    assert out["episodes"] == 4 and out["kept"] == 1 and out["rescued"] == 1 and out["same_before"]
-    early_change = table([True, False, True, True, False], [90, 500, 380, 450, 500])
-    assert not stats.trade(early_change, base, after_step=300)["same_before"]
+    out = stats.trade(late, base, after_step=300)  # the failure that ended at step 120 is not counted
+    assert out["episodes"] == 4 and out["kept"] == 1 and out["rescued"] == 1 and out["base_failures"] == 2
+    assert out["same_before"]
+    early_change = table([True, False, True, True, False, True], [100, 500, 380, 450, 500, 200])
+    assert not stats.trade(early_change, base, after_step=300)["same_before"]  # it rescued an early failure
     with pytest.raises(ValueError, match="same episodes"):
         stats.trade(late.iloc[:3], base)

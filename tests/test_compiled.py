@@ -61,12 +61,17 @@ def test_compiled_apf_matches_eager_on_the_same_states():
     sim = ForestSim(env, RewardConfig(), num_envs=16, seed=3, compile="off", auto_reset=False)
     eager, fast = (APF(cfg, env, 16, env.num_uavs, sim.device, compile=mode) for mode in ("off", "on"))
     escapes = 0
-    for _ in range(60):
-        a, b = eager.act(sim), fast.act(sim)
-        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
-        for name in ("history", "escape_sign", "escape_from"):
-            torch.testing.assert_close(getattr(fast, name), getattr(eager, name), rtol=1e-5, atol=1e-5, msg=name)
-        assert torch.equal(fast.escape_left, eager.escape_left)
-        escapes += int((eager.escape_left > 0).sum())
-        sim.step(a)
+    with torch.inference_mode():  # as in training's rollouts, with resets written into the compiled outputs
+        for step in range(60):
+            a, b = eager.act(sim), fast.act(sim)
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-5)
+            for name in ("history", "escape_sign", "escape_from"):
+                torch.testing.assert_close(getattr(fast, name), getattr(eager, name), rtol=1e-5, atol=1e-5, msg=name)
+            assert torch.equal(fast.escape_left, eager.escape_left)
+            escapes += int((eager.escape_left > 0).sum())
+            sim.step(a)
+            if step == 40:
+                again = torch.tensor([2, 5])
+                sim.reset(again)
+                eager.reset(again), fast.reset(again)
     assert escapes > 0, "no UAV escaped: the escape path was not compared"

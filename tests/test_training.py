@@ -696,7 +696,8 @@ def test_correlated_noise_keeps_rsl_rls_gaussian_and_correlates_rollout_samples_
     assert abs(float((update[1:] * update[:-1]).mean())) < 0.03
     with torch.inference_mode():
         actions = actor(obs, stochastic_output=True)
-        expected = torch.distributions.Normal(actor.output_mean, actor.output_std).log_prob(actions).sum(-1)
+        mean = actor(obs)  # the deterministic output; the std is init_std until trained
+        expected = torch.distributions.Normal(mean, torch.full_like(mean, 0.5)).log_prob(actions).sum(-1)
         torch.testing.assert_close(actor.get_output_log_prob(actions), expected)
     with pytest.raises(ValueError, match="correlation must be in"):
         CorrelatedGaussianDistribution(3, correlation=1.0)
