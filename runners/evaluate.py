@@ -16,7 +16,6 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from formation.apf import APF  # noqa: E402
 from formation.chain import STATE_FILE, make_frozen_pilots  # noqa: E402
 from formation.config import APFConfig, Config, ConfigError, EnvConfig, validate_apf, validate_env  # noqa: E402
 from formation.controllers import Hover, Pilots  # noqa: E402
@@ -91,8 +90,7 @@ def pilots_for(cfg: Config, controller: str, run_dir: Path | None = None) -> Pil
             raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
         return make_frozen_pilots(cfg, run_policies(run_dir, cfg))
     if controller == "apf":
-        return lambda sim: Pilots(sim.num_uavs, APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device,
-                                                    compile=sim.compile))
+        return make_frozen_pilots(cfg, {})  # no policies: every UAV flies the APF
     if controller == "hover":
         return lambda sim: Pilots(sim.num_uavs, Hover())
     raise ConfigError("controller", f"{controller!r} is not available in this build")
