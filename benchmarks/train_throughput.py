@@ -2,7 +2,7 @@
 
     python benchmarks/train_throughput.py [--envs 256 1024 4096] [--iterations 6] [--threads 2] [--compile auto]
                                           [--mixed-precision off on] [--gather once rsl]
-                                          [--apf compiled eager]
+                                          [--apf compiled eager] [--distribution axis rsl]
 
 For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env,
 5 epochs, 4 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into
@@ -11,12 +11,15 @@ bookkeeping, and the PPO update. ``--mixed-precision off on`` measures both sett
 (bfloat16 autocast in the PPO update); ``--gather once rsl`` measures our mini-batches gathered once per update
 (:func:`formation.chain.gather_once_mini_batches`, the default) against rsl-rl's own generator, which gathers them
 again every epoch (the same batches); ``--apf compiled eager`` measures the APF compiled with the step (what
-training does, ``APF(compile=...)``) against the eager APF. Prints a markdown table.
+training does, ``APF(compile=...)``) against the eager APF; ``--distribution axis rsl`` measures the per-axis
+Gaussian training uses (:class:`formation.noise.AxisGaussianDistribution`) against rsl-rl's own
+``GaussianDistribution`` (the same policy). Prints a markdown table.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import platform
 import statistics
 import sys
@@ -38,7 +41,7 @@ from formation.policies import FrozenPolicies, policy_from_actor  # noqa: E402
 
 
 def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False,
-            gather: str = "once", apf: str = "compiled") -> dict:
+            gather: str = "once", apf: str = "compiled", distribution: str = "axis") -> dict:
     cfg = TrainConfig()
     cfg.ppo.num_envs = num_envs
     cfg.ppo.mixed_precision = mixed_precision
@@ -48,7 +51,10 @@ def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, m
     pilots = Pilots(n, APF(cfg.apf, cfg.env, num_envs, n, device, compile=compile_mode if apf == "compiled" else "off"))
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots.assign(learner, None), num_envs, device=device,
                          compile=compile_mode)
-    runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, "cpu")
+    train_cfg = train_cfg_dict(cfg.ppo)
+    if distribution == "rsl":
+        train_cfg["actor"]["distribution_cfg"]["class_name"] = "GaussianDistribution"
+    runner = StageRunner(venv, train_cfg, None, "cpu")
     if gather == "rsl":
         runner.alg.storage.mini_batch_generator = MethodType(RolloutStorage.mini_batch_generator, runner.alg.storage)
     if teammates == "policies":
@@ -91,25 +97,26 @@ def main() -> None:
                         help="mini-batch gathering: ours once per update, or rsl-rl's once per epoch")
     parser.add_argument("--apf", nargs="+", default=["compiled"], choices=["compiled", "eager"],
                         help="the APF compiled like the step (training's default) or eager")
+    parser.add_argument("--distribution", nargs="+", default=["axis"], choices=["axis", "rsl"],
+                        help="the policy's Gaussian: per axis (training's default) or rsl-rl's own")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"# train throughput: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"{args.threads} threads, compile={args.compile}, 1 learner + 8 teammates, 24 steps/env, 5x4 updates")
-    print("| num_envs | teammates | APF | gather | mixed precision | learner samples/s | sim % | teammates % "
-          "| learner act % | PPO update % | PPO update, s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| num_envs | teammates | APF | gather | mixed precision | Gaussian | learner samples/s | sim % "
+          "| teammates % | learner act % | PPO update % | PPO update, s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for num_envs in args.envs:
         for teammates in ("apf", "policies"):
-            for apf in args.apf if teammates == "apf" else args.apf[:1]:  # frozen teammates fly no APF
-                for gather in args.gather:
-                    for mixed in args.mixed_precision:
-                        m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on", gather, apf)
-                        share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
-                        kind = "APF" if teammates == "apf" else "8 frozen policies"
-                        print(f"| {num_envs} | {kind} | {apf if teammates == 'apf' else '-'} | {gather} | {mixed} | "
-                              f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
-                              f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
-
+            apfs = args.apf if teammates == "apf" else args.apf[:1]  # frozen teammates fly no APF
+            for apf, gather, mixed, dist in itertools.product(apfs, args.gather, args.mixed_precision,
+                                                              args.distribution):
+                m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on", gather, apf, dist)
+                share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
+                kind = "APF" if teammates == "apf" else "8 frozen policies"
+                print(f"| {num_envs} | {kind} | {apf if teammates == 'apf' else '-'} | {gather} | {mixed} | {dist} | "
+                      f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
+                      f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
 
 if __name__ == "__main__":
     main()

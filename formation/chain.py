@@ -112,15 +112,16 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
 
 
 def distribution_cfg(ppo: PPOConfig) -> dict:
-    """rsl-rl's action distribution for ``ppo.std``: one learned std per axis, or a log std output per state
-    (its std head starts at zero weights and ``log(init_std)`` bias: ``init_std`` in every state); with
-    ``ppo.noise_correlation`` the per-axis Gaussian whose rollout noise is correlated in time."""
+    """rsl-rl's action distribution for ``ppo.std``: one learned std per axis (rsl-rl's Gaussian, its
+    log-probability and entropy computed per axis: :class:`formation.noise.AxisGaussianDistribution`), or a log std
+    output per state (its std head starts at zero weights and ``log(init_std)`` bias: ``init_std`` in every state);
+    with ``ppo.noise_correlation`` the per-axis Gaussian whose rollout noise is correlated in time."""
     if ppo.std == "state":
         return {"class_name": "HeteroscedasticGaussianDistribution", "init_std": ppo.init_std, "std_type": "log"}
     if ppo.noise_correlation > 0:
         return {"class_name": "formation.noise:CorrelatedGaussianDistribution", "init_std": ppo.init_std,
                 "correlation": ppo.noise_correlation}
-    return {"class_name": "GaussianDistribution", "init_std": ppo.init_std}
+    return {"class_name": "formation.noise:AxisGaussianDistribution", "init_std": ppo.init_std}
 
 
 def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num_epochs: int = 8
@@ -333,7 +334,7 @@ class ChainTrainer:
         if checkpoint is None and previous is None and self.residual:
             zero_last_layer(runner.alg.actor)
         warmup_until = 0
-        if previous is None and stage.uav >= 0 and self.cfg.chain.imitation_steps > 0:
+        if previous is None and self.cfg.chain.imitation_steps > 0:  # a UAV's first stage, or the shared policy's
             if checkpoint is None:
                 self._imitate(runner, stage)
             warmup_until = self.cfg.chain.critic_warmup
@@ -418,7 +419,8 @@ class ChainTrainer:
         return keys.to(self.device), chain.hard_fraction
 
     def _imitate(self, runner: StageRunner, stage: Stage) -> None:
-        """Fit the fresh actor to APF demonstrations (``chain.imitation_steps``), the same ones for every UAV."""
+        """Fit the fresh actor to APF demonstrations (``chain.imitation_steps``), the same ones for every UAV (and
+        for the one shared policy of ``simultaneous_shared``: the demonstrations hold every UAV's samples)."""
         chain = self.cfg.chain
         if self._demonstrations is None:
             steps = max(1, math.ceil(chain.imitation_steps / self.cfg.ppo.num_envs))

@@ -554,6 +554,9 @@ def validate(cfg: Config) -> None:
         if cfg.ppo.rnn_hidden_dim > 0 and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "fits a feed-forward actor to single APF steps: set it to 0 "
                               "with ppo.rnn_hidden_dim > 0")
+        if cfg.chain.mode == "simultaneous_independent" and cfg.chain.imitation_steps > 0:
+            raise ConfigError("chain.imitation_steps", "is not supported with chain.mode=simultaneous_independent "
+                              "(chain and simultaneous_shared fit their fresh actors): set it to 0")
         if cfg.ppo.residual != "none" and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "fits an actor to the APF, which a residual policy "
                               "(ppo.residual=apf) already flies on: set it to 0")

@@ -1,4 +1,5 @@
-"""Exploration noise correlated in time, for rsl-rl's PPO (``ppo.noise_correlation``, ours)."""
+"""rsl-rl's Gaussian policy with one std per action axis, computed per axis (:class:`AxisGaussianDistribution`,
+what ``ppo.std=axis`` trains), and exploration noise correlated in time (``ppo.noise_correlation``, ours)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,39 @@ import math
 import torch
 from rsl_rl.modules.distribution import GaussianDistribution
 
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
-class CorrelatedGaussianDistribution(GaussianDistribution):
+
+class AxisGaussianDistribution(GaussianDistribution):
+    """rsl-rl's ``GaussianDistribution`` (one learned std per action axis, shared by every state) whose
+    log-probability and entropy take the log of the D stds once, not of the std broadcast to every sample.
+
+    ``torch.distributions.Normal`` broadcasts the std to the batch's shape, and its ``log_prob`` and ``entropy``
+    then take ``log`` and ``square`` of that stride-0 view element by element, a slow path on CPU: at 4096 envs
+    they were 8% of rsl-rl's PPO update. Here ``log_prob(x) = -0.5 * sum(((x - mean) / std)^2) - sum(log std) -
+    D log(sqrt(2 pi))`` and ``entropy = sum(0.5 + log(sqrt(2 pi)) + log std)``, the same expressions summed in
+    another order (equal to about 1e-6; tested). Sampling, the mean, the std and the KL are rsl-rl's.
+    """
+
+    def update(self, mlp_output: torch.Tensor) -> None:
+        super().update(mlp_output)
+        if self.std_type == "scalar":
+            self._axis_std = self.std_param.clamp(self.std_range[0], self.std_range[1])
+        else:
+            self._axis_std = torch.exp(self.log_std_param.clamp(self.log_std_range[0], self.log_std_range[1]))
+
+    @property
+    def entropy(self) -> torch.Tensor:
+        mean = self._distribution.mean  # type: ignore[union-attr]
+        return (0.5 + _LOG_SQRT_2PI + self._axis_std.log()).sum().expand(mean.shape[:-1])
+
+    def log_prob(self, outputs: torch.Tensor) -> torch.Tensor:
+        mean, std = self._distribution.mean, self._axis_std  # type: ignore[union-attr]
+        z = (outputs - mean) / std
+        return -0.5 * z.square().sum(dim=-1) - (std.log().sum() + std.numel() * _LOG_SQRT_2PI)
+
+
+class CorrelatedGaussianDistribution(AxisGaussianDistribution):
     """rsl-rl's Gaussian policy (one learned std per axis) whose rollout samples are ``mean + std * e_t`` with
     ``e_t = rho e_(t-1) + sqrt(1 - rho^2) z_t``, z_t ~ N(0, I): an AR(1) process per env and axis, each e_t still
     N(0, I), so each action's marginal density is rsl-rl's N(mean, std), and PPO's log-probabilities, KL and

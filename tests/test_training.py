@@ -270,6 +270,25 @@ def test_a_recurrent_chain_trains_flies_frozen_teammates_and_evaluates(mode, tmp
     assert len(rows) == 4 and all(r["steps"] >= 1 for r in rows)
 
 
+def test_the_shared_policy_starts_from_the_apf_imitation_in_its_first_stage_only(tmp_path):
+    """``chain.imitation_steps`` with ``simultaneous_shared``: the shared actor is fitted to the APF before its
+    first stage (critic warm-up included); later stages continue from it."""
+    from formation.chain import ChainTrainer
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = \
+        "simultaneous_shared", 0, 256, 0
+    cfg.chain.imitation_steps, cfg.chain.imitation_epochs, cfg.chain.critic_warmup = 160, 5, 1
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    trainer = ChainTrainer(cfg, tmp_path / "run", progress=False)
+    trainer.run()
+    fitted = [json.loads((tmp_path / "run" / "stages" / s.name / "imitation.json").read_text())
+              for s in trainer.stages if (tmp_path / "run" / "stages" / s.name / "imitation.json").exists()]
+    assert len(fitted) == 1 and fitted[0]["samples"] == 16 * 10 * 2 and fitted[0]["mse"] < 0.05
+    assert not (tmp_path / "run" / "stages" / trainer.stages[1].name / "imitation.json").exists()
+
+
 def test_warm_start_begins_a_uav_from_the_policy_trained_before_it(tmp_path):
     from formation.chain import ChainTrainer
 
@@ -667,6 +686,37 @@ def test_evaluating_a_residual_run_uses_the_apf_it_was_trained_on(tmp_path):
     trained.ppo.residual = "apf"
     (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(trained)))
     assert run_env(tmp_path, Config(), ["apf.escape_steps=3"]).apf.escape_steps == 3
+
+
+@pytest.mark.parametrize("std_type", ["scalar", "log"])
+def test_axis_gaussian_gives_rsl_rls_log_probs_entropy_and_gradients(std_type):
+    """The per-axis Gaussian training uses takes the log of each axis' std once; its log-probabilities, entropy
+    and their gradients are rsl-rl's ``GaussianDistribution``'s, and so are its samples from the same seed."""
+    from rsl_rl.modules.distribution import GaussianDistribution
+
+    from formation.noise import AxisGaussianDistribution
+
+    assert train_cfg_dict(PPOConfig())["actor"]["distribution_cfg"]["class_name"] == \
+        "formation.noise:AxisGaussianDistribution"
+    ours, theirs = AxisGaussianDistribution(3, 0.3, std_type=std_type), GaussianDistribution(3, 0.3, std_type=std_type)
+    with torch.no_grad():
+        for d in (ours, theirs):  # a std per axis, unequal
+            (d.std_param if std_type == "scalar" else d.log_std_param).mul_(torch.tensor([0.5, 1.0, 2.0]))
+    torch.manual_seed(0)
+    mean, actions = torch.randn(512, 3), torch.randn(512, 3)
+    results = []
+    for d in (ours, theirs):
+        m = mean.clone().requires_grad_(True)
+        d.update(m)
+        torch.manual_seed(1)
+        sample = d.sample()
+        logp, entropy = d.log_prob(actions), d.entropy
+        assert logp.shape == entropy.shape == (512,)
+        (logp.square().mean() + 3.0 * entropy.mean()).backward()
+        std = d.std_param if std_type == "scalar" else d.log_std_param
+        results.append((logp.detach(), entropy.detach(), m.grad, std.grad, sample, d.std))
+    for a, b in zip(*results, strict=True):
+        torch.testing.assert_close(a, b)
 
 
 def test_correlated_noise_keeps_rsl_rls_gaussian_and_correlates_rollout_samples_only():
