@@ -3,6 +3,7 @@
     python benchmarks/train_throughput.py [--envs 256 1024 4096] [--iterations 6] [--threads 2] [--compile auto]
                                           [--mixed-precision off on] [--gather once rsl]
                                           [--apf compiled eager] [--distribution axis rsl]
+                                          [--malloc retain|default]
 
 For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env,
 5 epochs, 4 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into
@@ -13,7 +14,9 @@ bookkeeping, and the PPO update. ``--mixed-precision off on`` measures both sett
 again every epoch (the same batches); ``--apf compiled eager`` measures the APF compiled with the step (what
 training does, ``APF(compile=...)``) against the eager APF; ``--distribution axis rsl`` measures the per-axis
 Gaussian training uses (:class:`formation.noise.AxisGaussianDistribution`) against rsl-rl's own
-``GaussianDistribution`` (the same policy). Prints a markdown table.
+``GaussianDistribution`` (the same policy). ``--malloc default`` leaves glibc malloc as it is; training's
+``sim.retain_memory`` (:func:`formation.host.retain_freed_memory`, the default ``retain``) keeps freed memory for
+reuse. It applies to the whole process, so compare the two in separate runs. Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from formation.apf import APF  # noqa: E402
 from formation.chain import StageRunner, train_cfg_dict  # noqa: E402
 from formation.config import TrainConfig  # noqa: E402
 from formation.controllers import Pilots  # noqa: E402
+from formation.host import retain_freed_memory  # noqa: E402
 from formation.learner_env import LearnerVecEnv  # noqa: E402
 from formation.policies import FrozenPolicies, policy_from_actor  # noqa: E402
 
@@ -99,10 +103,15 @@ def main() -> None:
                         help="the APF compiled like the step (training's default) or eager")
     parser.add_argument("--distribution", nargs="+", default=["axis"], choices=["axis", "rsl"],
                         help="the policy's Gaussian: per axis (training's default) or rsl-rl's own")
+    parser.add_argument("--malloc", default="retain", choices=["retain", "default"],
+                        help="glibc malloc keeps freed memory (training's sim.retain_memory) or runs as it is")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    retained = args.malloc == "retain" and retain_freed_memory()
     print(f"# train throughput: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
-          f"{args.threads} threads, compile={args.compile}, 1 learner + 8 teammates, 24 steps/env, 5x4 updates")
+          f"{args.threads} threads, compile={args.compile}, "
+          f"malloc {'retains freed memory' if retained else 'default'}, "
+          "1 learner + 8 teammates, 24 steps/env, 5x4 updates")
     print("| num_envs | teammates | APF | gather | mixed precision | Gaussian | learner samples/s | sim % "
           "| teammates % | learner act % | PPO update % | PPO update, s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")

@@ -202,6 +202,9 @@ class SimConfig:
     """``auto`` (compile when torch.compile works, else eager with a warning), ``on`` or ``off`` (eager)."""
     threads: int = 0
     """torch intra-op threads; 0 keeps torch's default."""
+    retain_memory: bool = True
+    """glibc malloc keeps freed memory for reuse instead of returning it to the kernel
+    (:func:`formation.host.retain_freed_memory`; ours): fewer page faults, a resident size at the run's peak."""
 
 
 @dataclass

@@ -40,6 +40,7 @@ declare -A ARM=(
   [best_no_heuristic]="experiment=ours_imitation heuristic=off"
   [chain_select]="experiment=ours_imitation chain.select_every=50"
   [ours_shared]="experiment=ours chain.mode=simultaneous_shared"
+  [ours_shared_imitation]="experiment=ours_imitation chain.mode=simultaneous_shared"
   [ours_independent]="experiment=ours chain.mode=simultaneous_independent"
   [ours_shared_gru]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64"
   [ours_residual]="experiment=ours_residual"
@@ -62,7 +63,7 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_residual_bonus300 ours_shared_residual_observe ours_residual_observe
        ours_shared_residual_slow ours_shared_residual_state_std
        ours_shared_residual_hard ours_shared_residual_late ours_shared_residual_late_hard
-       ours_shared_residual_correlated"
+       ours_shared_residual_correlated ours_shared_imitation"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"

@@ -10,12 +10,12 @@ import os
 import sys
 from pathlib import Path
 
-import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from formation import host  # noqa: E402
 from formation.chain import STATE_FILE, make_frozen_pilots  # noqa: E402
 from formation.config import APFConfig, Config, ConfigError, EnvConfig, validate_apf, validate_env  # noqa: E402
 from formation.controllers import Hover, Pilots  # noqa: E402
@@ -147,8 +147,7 @@ def run_logged(cfg: Config, factory: PilotsFactory, out_dir: Path | None, config
 def evaluate(cfg: Config, controller: str, run_dir: Path | None = None, out_dir: Path | None = None,
              config_yaml: str = "") -> tuple[list[dict], dict]:
     """Run the evaluation of ``controller`` and return its rows and metrics (rollout logs into ``out_dir``)."""
-    if cfg.sim.threads:
-        torch.set_num_threads(cfg.sim.threads)
+    host.apply(cfg.sim)
     rows = run_logged(cfg, pilots_for(cfg, controller, run_dir), out_dir, config_yaml)
     metrics = summarize(rows, cfg.eval.seed, cfg.env.dt)
     metrics.update(controller=controller, split=cfg.eval.split)

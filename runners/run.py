@@ -18,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from formation import host  # noqa: E402
 from formation.chain import STATE_FILE, ChainTrainer, RunError, describe, make_frozen_pilots, write_json  # noqa: E402
 from formation.config import ConfigError, TrainConfig  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
@@ -110,8 +111,7 @@ def task(dcfg: DictConfig) -> None:
         cfg: TrainConfig = common.check_config(dcfg)
     except ConfigError as err:
         common.fail(str(err))
-    if cfg.sim.threads:
-        torch.set_num_threads(cfg.sim.threads)
+    host.apply(cfg.sim)
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     prepare_run_dir(run_dir, cfg, dcfg)
     trainer = ChainTrainer(cfg, run_dir, progress=True, stage_eval=stage_evaluator(cfg))

@@ -116,3 +116,31 @@ def test_command_line_errors_are_one_line_with_exit_code_2(args, needle, tmp_pat
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "run").exists() and not (tmp_path / "m").exists()
+
+
+_FAULTS = """
+import resource, sys
+import numpy as np
+from formation.host import retain_freed_memory
+if sys.argv[1] == "retain":
+    assert retain_freed_memory()
+def churn():  # what a PPO update does: blocks of several MiB allocated and freed again and again
+    blocks = [np.ones(6 << 18, np.float32) for _ in range(10)]
+    del blocks
+churn()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    churn()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_retained_memory_is_not_faulted_in_again():
+    """``sim.retain_memory`` (on by default): freed blocks of several MiB are reused without new page faults;
+    glibc's defaults give them back to the kernel and fault them in again."""
+    faults = {mode: int(subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True,
+                                       check=True, cwd=Path(__file__).resolve().parents[1]).stdout)
+              for mode in ("default", "retain")}
+    assert faults["default"] > 5000 and faults["retain"] < faults["default"] / 10, faults
+    assert Config().sim.retain_memory

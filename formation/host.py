@@ -1,0 +1,44 @@
+"""Process-wide settings of the machine a run uses: torch threads and glibc malloc's handling of freed memory."""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+import torch
+
+from formation.config import SimConfig
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+"""glibc ``mallopt`` parameters (malloc.h)."""
+MMAP_THRESHOLD = 32 << 20
+"""Allocations below this many bytes come from the heap (glibc's largest allowed value on 64-bit)."""
+
+
+def retain_freed_memory() -> bool:
+    """Make glibc malloc keep freed memory for the next allocations instead of returning it to the kernel.
+
+    By default glibc serves large blocks (above a threshold that adapts between 128 KiB and 32 MiB) with their own
+    ``mmap`` and gives them back on ``free``, and trims the heap's top when it grows past twice that threshold.
+    A PPO iteration allocates and frees activations of several MiB hundreds of times, so each is faulted in page
+    by page again: 24-60 k page faults per PPO update at 4096 envs here. With the threshold fixed at 32 MiB and
+    no trimming, the update faults no page after the first iterations; the cost is a resident size that stays
+    at the run's peak. Returns False (and changes nothing) where the C library is not glibc.
+    """
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
+
+
+def apply(sim: SimConfig) -> None:
+    """``sim.threads`` (torch intra-op threads; 0 keeps torch's default) and ``sim.retain_memory``."""
+    if sim.threads:
+        torch.set_num_threads(sim.threads)
+    if sim.retain_memory:
+        retain_freed_memory()
