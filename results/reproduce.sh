@@ -41,6 +41,8 @@ declare -A ARM=(
   [chain_select]="experiment=ours_imitation chain.select_every=50"
   [ours_shared]="experiment=ours chain.mode=simultaneous_shared"
   [ours_shared_imitation]="experiment=ours_imitation chain.mode=simultaneous_shared"
+  [ours_shared_imitation_2x]="experiment=ours_imitation chain.mode=simultaneous_shared chain.steps_per_stage=2000000"
+  [ours_shared_imitation_no_heuristic]="experiment=ours_imitation chain.mode=simultaneous_shared heuristic=off"
   [ours_independent]="experiment=ours chain.mode=simultaneous_independent"
   [ours_shared_gru]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64"
   [ours_residual]="experiment=ours_residual"
@@ -63,7 +65,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_residual_bonus300 ours_shared_residual_observe ours_residual_observe
        ours_shared_residual_slow ours_shared_residual_state_std
        ours_shared_residual_hard ours_shared_residual_late ours_shared_residual_late_hard
-       ours_shared_residual_correlated ours_shared_imitation"
+       ours_shared_residual_correlated ours_shared_imitation ours_shared_imitation_2x
+       ours_shared_imitation_no_heuristic"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
