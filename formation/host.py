@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
+import platform
+import warnings
 
 import torch
 
@@ -23,22 +24,23 @@ def retain_freed_memory() -> bool:
     A PPO iteration allocates and frees activations of several MiB hundreds of times, so each is faulted in page
     by page again: 24-60 k page faults per PPO update at 4096 envs here. With the threshold fixed at 32 MiB and
     no trimming, the update faults no page after the first iterations; the cost is a resident size that stays
-    at the run's peak. Returns False (and changes nothing) where the C library is not glibc.
+    at the run's peak. Returns True when both settings took, False where the C library is not glibc (nothing
+    changed) or where glibc refused one of them.
     """
-    name = ctypes.util.find_library("c")
-    if name is None:
+    if platform.libc_ver()[0] != "glibc":
         return False
     try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
+        mallopt = ctypes.CDLL(None).mallopt  # the process's own C library
     except (OSError, AttributeError):
         return False
     return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1))
 
 
 def apply(sim: SimConfig) -> None:
-    """``sim.threads`` (torch intra-op threads; 0 keeps torch's default) and ``sim.retain_memory``."""
+    """``sim.threads`` (torch intra-op threads; 0 keeps torch's default) and ``sim.retain_memory`` (a warning where
+    it cannot be applied)."""
     if sim.threads:
         torch.set_num_threads(sim.threads)
-    if sim.retain_memory:
-        retain_freed_memory()
+    if sim.retain_memory and not retain_freed_memory():
+        warnings.warn("sim.retain_memory: glibc's mallopt is not available here; malloc runs with its defaults",
+                      stacklevel=2)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -135,12 +137,14 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt")
 def test_retained_memory_is_not_faulted_in_again():
     """``sim.retain_memory`` (on by default): freed blocks of several MiB are reused without new page faults;
-    glibc's defaults give them back to the kernel and fault them in again."""
+    glibc's defaults give them back to the kernel and fault them in again. (numpy's huge pages are off here: with
+    them, a host that grants huge pages would fault far fewer, larger pages in either mode.)"""
+    env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": "0"}
     faults = {mode: int(subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True, text=True,
-                                       check=True, cwd=Path(__file__).resolve().parents[1]).stdout)
+                                       check=True, cwd=Path(__file__).resolve().parents[1], env=env).stdout)
               for mode in ("default", "retain")}
     assert faults["default"] > 5000 and faults["retain"] < faults["default"] / 10, faults
     assert Config().sim.retain_memory

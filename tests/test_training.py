@@ -272,7 +272,7 @@ def test_a_recurrent_chain_trains_flies_frozen_teammates_and_evaluates(mode, tmp
 
 def test_the_shared_policy_starts_from_the_apf_imitation_in_its_first_stage_only(tmp_path):
     """``chain.imitation_steps`` with ``simultaneous_shared``: the shared actor is fitted to the APF before its
-    first stage (critic warm-up included); later stages continue from it."""
+    first stage, and only then (later stages continue from it)."""
     from formation.chain import ChainTrainer
 
     cfg = TrainConfig()
