@@ -53,6 +53,7 @@ from formation.chain import StageRunner, make_frozen_pilots, train_cfg_dict  # n
 from formation.config import EvalConfig, HeuristicConfig, PPOConfig, TrainConfig  # noqa: E402
 from formation.controllers import Pilots  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
+from formation.host import retain_freed_memory  # noqa: E402
 from formation.learner_env import LearnerVecEnv  # noqa: E402
 from formation.metrics import json_safe, summarize  # noqa: E402
 from formation.pettingzoo import reward_preset  # noqa: E402
@@ -193,11 +194,12 @@ def main() -> None:
     if args.sb3_threads is None:
         args.sb3_threads = args.threads
     cfg = task_config(args)
+    retained = retain_freed_memory()  # as training does (sim.retain_memory), for both sides of this process
     per_update = args.envs * args.steps_per_env
     iterations = max(1, math.ceil(args.budget / per_update))
     print(f"# peer comparison: torch {torch.__version__}, {platform.processor() or platform.machine()}; "
-          f"budget {args.budget:,} learner samples -> {iterations} updates of {per_update:,} samples each side",
-          flush=True)
+          f"budget {args.budget:,} learner samples -> {iterations} updates of {per_update:,} samples each side; "
+          f"malloc {'retains freed memory' if retained else 'default'}", flush=True)
     results: dict = {"meta": {"budget": args.budget, "iterations": iterations, "samples_per_update": per_update,
                               "torch": torch.__version__, "args": {k: str(v) for k, v in vars(args).items()},
                               "ppo": asdict(cfg.ppo), "reward": asdict(cfg.reward)}}
