@@ -9,5 +9,5 @@ device: cuda
 compile: auto
 # torch intra-op threads, count; 0 keeps torch's default
 threads: 0
-# glibc malloc keeps freed memory for reuse, fewer page faults, resident size at the run's peak (ours)
+# glibc malloc keeps freed memory for reuse: fewer page faults, a resident size at the run's peak, bool (ours)
 retain_memory: true
