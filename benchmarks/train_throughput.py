@@ -127,5 +127,6 @@ def main() -> None:
                       f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
                       f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
 
+
 if __name__ == "__main__":
     main()

@@ -22,7 +22,7 @@ def retain_freed_memory() -> bool:
     By default glibc serves large blocks (above a threshold that adapts between 128 KiB and 32 MiB) with their own
     ``mmap`` and gives them back on ``free``, and trims the heap's top when it grows past twice that threshold.
     A PPO iteration allocates and frees activations of several MiB hundreds of times, so each is faulted in page
-    by page again: 24-60 k page faults per PPO update at 4096 envs here. With the threshold fixed at 32 MiB and
+    by page again: 23-60 k page faults per PPO update at 4096 envs here. With the threshold fixed at 32 MiB and
     no trimming, the update faults no page after the first iterations; the cost is a resident size that stays
     at the run's peak. Returns True when both settings took, False where the C library is not glibc (nothing
     changed) or where glibc refused one of them.

@@ -16,18 +16,19 @@ class AxisGaussianDistribution(GaussianDistribution):
     log-probability and entropy take the log of the D stds once, not of the std broadcast to every sample.
 
     ``torch.distributions.Normal`` broadcasts the std to the batch's shape, and its ``log_prob`` and ``entropy``
-    then take ``log`` and ``square`` of that stride-0 view element by element, a slow path on CPU: at 4096 envs
-    they were 8% of rsl-rl's PPO update. Here ``log_prob(x) = -0.5 * sum(((x - mean) / std)^2) - sum(log std) -
-    D log(sqrt(2 pi))`` and ``entropy = sum(0.5 + log(sqrt(2 pi)) + log std)``, the same expressions summed in
-    another order (equal to about 1e-6; tested). Sampling, the mean, the std and the KL are rsl-rl's.
+    then take ``log`` and ``square`` of that stride-0 view element by element, a slow path on CPU (``aten::log``
+    alone was 3% of rsl-rl's PPO update at 4096 envs). Here
+    ``log_prob(x) = -0.5 * sum(((x - mean) / std)^2) - sum(log std) - D log(sqrt(2 pi))`` and
+    ``entropy = sum(0.5 + log(sqrt(2 pi)) + log std)``, the same expressions summed in another order (equal to
+    about 1e-6; tested). Sampling, the mean, the std and the KL are rsl-rl's; the D stds are read back from
+    rsl-rl's distribution, not computed again.
     """
 
-    def update(self, mlp_output: torch.Tensor) -> None:
-        super().update(mlp_output)
-        if self.std_type == "scalar":
-            self._axis_std = self.std_param.clamp(self.std_range[0], self.std_range[1])
-        else:
-            self._axis_std = torch.exp(self.log_std_param.clamp(self.log_std_range[0], self.log_std_range[1]))
+    @property
+    def _axis_std(self) -> torch.Tensor:
+        """The D stds: one sample's row of the broadcast std (a view, so gradients reach rsl-rl's std parameter)."""
+        scale = self._distribution.scale  # type: ignore[union-attr]
+        return scale[(0,) * (scale.dim() - 1)]
 
     @property
     def entropy(self) -> torch.Tensor:
