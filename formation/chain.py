@@ -39,7 +39,7 @@ from formation.apf import APF
 from formation.config import ChainConfig, Config, PPOConfig, TrainConfig
 from formation.controllers import Pilots
 from formation.evaluate import run_episodes
-from formation.imitation import apf_demonstrations, fit_actor
+from formation.imitation import apf_sequences, fit_actor, fit_recurrent_actor
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
 from formation.policies import FrozenPolicies, PolicyError, load_policy, policy_from_actor, save_policy
@@ -229,7 +229,7 @@ class ChainTrainer:
         samples_per_step = cfg.ppo.num_envs * (1 if cfg.chain.mode == "chain" else cfg.env.num_uavs)
         self.iterations = max(1, math.ceil(cfg.chain.steps_per_stage / (samples_per_step * cfg.ppo.num_steps_per_env)))
         self.samples_per_iteration = samples_per_step * cfg.ppo.num_steps_per_env
-        self._demonstrations: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._demonstrations: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.residual = cfg.ppo.residual == "apf"
         """Policies learn a correction to the APF's action (``ppo.residual=apf``)."""
         self.observe_base = cfg.ppo.observe_base
@@ -420,19 +420,27 @@ class ChainTrainer:
 
     def _imitate(self, runner: StageRunner, stage: Stage) -> None:
         """Fit the fresh actor to APF demonstrations (``chain.imitation_steps``), the same ones for every UAV (and
-        for the one shared policy of ``simultaneous_shared``: the demonstrations hold every UAV's samples)."""
+        for the one shared policy of ``simultaneous_shared``: the demonstrations hold every UAV's samples). A
+        recurrent actor is fitted along the demonstrated sequences, a feed-forward one on their single steps."""
         chain = self.cfg.chain
         if self._demonstrations is None:
             steps = max(1, math.ceil(chain.imitation_steps / self.cfg.ppo.num_envs))
-            self._demonstrations = apf_demonstrations(self.cfg, self.cfg.ppo.num_envs, steps,
-                                                      seed=self.cfg.seed * 100_003 + 50_000)
-        obs, actions = self._demonstrations
-        mse = fit_actor(runner.alg.actor, runner.alg.critic, obs, actions, chain.imitation_epochs,
-                        seed=self.cfg.seed * 100_003 + stage.index)
+            self._demonstrations = apf_sequences(self.cfg, self.cfg.ppo.num_envs, steps,
+                                                 seed=self.cfg.seed * 100_003 + 50_000)
+        obs, actions, starts = self._demonstrations
+        seed = self.cfg.seed * 100_003 + stage.index
+        actor, critic = runner.alg.actor, runner.alg.critic
+        if getattr(actor, "is_recurrent", False):
+            mse = fit_recurrent_actor(actor, critic, obs, actions, starts, chain.imitation_epochs, seed=seed)
+        else:
+            mse = fit_actor(actor, critic, obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3),
+                            chain.imitation_epochs, seed=seed)
+        samples = obs.shape[0] * obs.shape[1]
         write_json(self.run_dir / "stages" / stage.name / "imitation.json",
-                   {"samples": len(obs), "epochs": chain.imitation_epochs, "mse": mse})
+                   {"samples": samples, "epochs": chain.imitation_epochs, "mse": mse,
+                    "fit": "sequences" if getattr(actor, "is_recurrent", False) else "steps"})
         if self.progress:
-            tqdm.write(f"{stage.name}: fitted to {len(obs):,} APF samples, mse {mse:.5f} (m/s)^2")
+            tqdm.write(f"{stage.name}: fitted to {samples:,} APF samples, mse {mse:.5f} (m/s)^2")
 
     @staticmethod
     def _start_critic_warmup(runner: StageRunner) -> None:

@@ -291,7 +291,8 @@ class ChainConfig:
     """A UAV's first stage starts from the weights of the policy trained last (ours; paper: from scratch)."""
     imitation_steps: int = 0
     """APF demonstration env steps (num_envs x steps; each step gives every UAV's sample) the actor's mean is
-    fitted to before a UAV's first stage (ours; 0 = off, the paper's start from scratch)."""
+    fitted to before a UAV's first stage (ours; 0 = off, the paper's start from scratch). A GRU actor
+    (``ppo.rnn_hidden_dim`` > 0) is fitted along the demonstrated episodes, its memory restarting with each."""
     imitation_epochs: int = 10
     """Passes over the demonstrations when fitting (ours)."""
     critic_warmup: int = 0
@@ -554,9 +555,6 @@ def validate(cfg: Config) -> None:
                               f"step {cfg.ppo.residual_from_step} on no episode is left to correct")
     if isinstance(getattr(cfg, "chain", None), ChainConfig):
         validate_chain(cfg.chain, cfg.env.num_uavs)
-        if cfg.ppo.rnn_hidden_dim > 0 and cfg.chain.imitation_steps > 0:
-            raise ConfigError("chain.imitation_steps", "fits a feed-forward actor to single APF steps: set it to 0 "
-                              "with ppo.rnn_hidden_dim > 0")
         if cfg.chain.mode == "simultaneous_independent" and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "is not supported with chain.mode=simultaneous_independent "
                               "(chain and simultaneous_shared fit their fresh actors): set it to 0")

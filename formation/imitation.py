@@ -7,6 +7,11 @@ samples: the observation is local, so one fit serves any slot). The APF only gui
 heuristic: the evaluated policy is the PPO-trained network alone, which never sees the APF's internal
 escape state. ``chain.critic_warmup`` then lets the critic learn the new actor's values for a few PPO
 iterations before the actor moves, so the first policy-gradient steps do not follow a random critic.
+
+A recurrent actor (rsl-rl ``RNNModel``, ``ppo.rnn_hidden_dim`` > 0) is fitted on the same demonstrations kept
+as sequences, one per UAV of each env, by truncated backpropagation through time: its GRU state starts at zero
+at each episode's first step, as in rollouts and evaluation, and is carried (detached) from one window to the
+next.
 """
 
 from __future__ import annotations
@@ -20,27 +25,43 @@ from formation.controllers import Pilots
 from formation.sim import ForestSim
 
 
-def apf_demonstrations(cfg: TrainConfig, num_envs: int, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Observations and APF actions of every UAV over ``steps`` batched steps of training episodes.
+def apf_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Observations and APF actions of every UAV over ``steps`` batched steps of training episodes, in time order.
 
     Returns:
-        ``(obs, actions)``, shapes (steps * num_envs * N, obs_dim) and (steps * num_envs * N, 3), m/s.
+        ``(obs, actions, starts)``, shapes (steps, num_envs * N, obs_dim), (steps, num_envs * N, 3) in m/s and
+        (steps, num_envs * N), bool: True where a sequence's sample is the first step of an episode. Column
+        ``e * N + n`` is UAV n of env e, as in ``sim.obs.reshape(-1, obs_dim)``.
     """
     device = torch.device(cfg.sim.device)
+    n = cfg.env.num_uavs
     sim = ForestSim(cfg.env, cfg.reward, num_envs, device=device, split="train", seed=seed, auto_reset=True)
-    apf = APF(cfg.apf, cfg.env, num_envs, cfg.env.num_uavs, device)
-    pilots = Pilots(cfg.env.num_uavs, apf)
-    obs, actions = [], []
+    apf = APF(cfg.apf, cfg.env, num_envs, n, device)
+    pilots = Pilots(n, apf)
+    obs, actions, starts = [], [], []
+    first = torch.ones(num_envs, dtype=torch.bool, device=device)
     with torch.inference_mode():
         for _ in range(steps):
             act = pilots.actions(sim)
             obs.append(sim.obs.reshape(-1, sim.obs_dim).clone())
             actions.append(act.reshape(-1, 3).clone())
+            starts.append(first.repeat_interleave(n))
             before = sim.state.episode.clone()
             sim.step(act)
-            restarted = (sim.state.episode != before).nonzero().squeeze(-1)
-            pilots.reset(restarted)
-    return torch.cat(obs).clone(), torch.cat(actions).clone()  # normal tensors, usable by autograd
+            first = sim.state.episode != before
+            pilots.reset(first.nonzero().squeeze(-1))
+    return torch.stack(obs).clone(), torch.stack(actions).clone(), torch.stack(starts).clone()  # usable by autograd
+
+
+def apf_demonstrations(cfg: TrainConfig, num_envs: int, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``apf_sequences``'s samples as one batch, for a feed-forward actor.
+
+    Returns:
+        ``(obs, actions)``, shapes (steps * num_envs * N, obs_dim) and (steps * num_envs * N, 3), m/s.
+    """
+    obs, actions, _ = apf_sequences(cfg, num_envs, steps, seed)
+    return obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3)
 
 
 def fit_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor,
@@ -69,3 +90,48 @@ def fit_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor
             loss_sum, batches = loss_sum + loss.item(), batches + 1
     return loss_sum / max(batches, 1)
 
+
+
+def fit_recurrent_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor,
+                        starts: torch.Tensor, epochs: int, seed: int, sequences: int = 256, window: int = 25,
+                        lr: float = 1e-3) -> float:
+    """Fit a recurrent actor's (rsl-rl ``RNNModel``, GRU) mean output to ``actions`` along the demonstrated
+    sequences and return the last epoch's MSE.
+
+    Args:
+        obs, actions, starts: ``apf_sequences``'s output, (T, B, obs_dim), (T, B, 3), (T, B).
+        sequences: sequences per minibatch; window: time steps per truncated-backpropagation window.
+    """
+    steps, count, obs_dim = obs.shape
+    flat = obs.reshape(-1, obs_dim)
+    for model in (actor, critic):
+        model.update_normalization(TensorDict({"policy": flat}, batch_size=[len(flat)]))
+    gru = actor.rnn.rnn
+    if not isinstance(gru, torch.nn.GRU):
+        raise TypeError(f"the recurrent imitation fit takes a GRU actor, got {type(gru).__name__}")
+    optimizer = torch.optim.Adam(list(gru.parameters()) + list(actor.mlp.parameters()), lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    keep = (~starts).to(obs.dtype).unsqueeze(-1)  # (T, B, 1): 0 where the GRU state restarts
+    loss_sum, batches = 0.0, 0
+    for _ in range(epochs):
+        order = torch.randperm(count, generator=gen).to(obs.device)
+        loss_sum, batches = 0.0, 0
+        for first in range(0, count, sequences):
+            idx = order[first:first + sequences]
+            x, restart, target = actor.obs_normalizer(obs[:, idx]), keep[:, idx], actions[:, idx]
+            hidden = torch.zeros(gru.num_layers, len(idx), gru.hidden_size, dtype=obs.dtype, device=obs.device)
+            for t0 in range(0, steps, window):
+                latents = []
+                for t in range(t0, min(t0 + window, steps)):
+                    out, hidden = gru(x[t:t + 1], hidden * restart[t])
+                    latents.append(out[0])
+                mean = actor.mlp(torch.stack(latents))
+                if actor.distribution is not None:  # as the actor's deterministic (mean) output
+                    mean = actor.distribution.deterministic_output(mean)
+                loss = torch.nn.functional.mse_loss(mean, target[t0:t0 + window])
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+                hidden = hidden.detach()
+                loss_sum, batches = loss_sum + loss.item(), batches + 1
+    return loss_sum / max(batches, 1)

@@ -316,7 +316,6 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["resume=maybe"], "resume"),
     (["chain.order=[1,"], "chain.order=[1,"),
     (["ppo.rnn_hidden_dim=-4"], "ppo.rnn_hidden_dim=-4: must be zero (no memory) or positive"),
-    (["experiment=ours_imitation", "ppo.rnn_hidden_dim=32"], "chain.imitation_steps: fits a feed-forward actor"),
     (["ppo.residual=pid"], "ppo.residual=pid: unknown value 'pid'; choose one of none, apf"),
     (["ppo.observe_base=true"], "observes the base a residual policy flies on: it needs ppo.residual=apf"),
     (["ppo.residual_from_step=100"], "ppo.residual_from_step=100: delays the correction a residual policy adds to its "

@@ -340,6 +340,43 @@ def test_imitation_fits_the_apf_and_critic_warmup_freezes_only_the_actor():
     assert not all(torch.equal(a, b) for a, b in zip(actor_w, actor.parameters(), strict=True))
 
 
+def test_a_recurrent_actor_is_fitted_along_apf_sequences_that_restart_with_each_episode():
+    """The GRU fit restarts the memory where an episode starts, as rollouts and the frozen policy do: the frozen
+    policy, stepped along the demonstrations with its state zeroed at each start, reproduces the fitted error."""
+    from formation.imitation import apf_sequences, fit_recurrent_actor
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=6), ppo=PPOConfig(num_envs=8, num_steps_per_env=4,
+                                                                                 obs_normalization=True,
+                                                                                 rnn_hidden_dim=16))
+    obs, actions, starts = apf_sequences(cfg, num_envs=8, steps=36, seed=3)
+    assert obs.shape == (36, 24, 33) and actions.shape == (36, 24, 3) and starts.shape == (36, 24)
+    assert starts[0].all() and starts.view(36, 8, 3).float().std(-1).max() == 0  # an env's UAVs restart together
+    every_sixth = torch.arange(36) % 6 == 0  # 6-step episodes time out; an early collision shifts an env's starts
+    assert starts[every_sixth].float().mean() > 0.8 and 0.1 < starts[~every_sixth].float().mean() + 1 / 6 < 0.25
+
+    pilots = Pilots(3, APF(APFConfig(), cfg.env, 8, 3, torch.device("cpu"))).assign(1, None)
+    runner = StageRunner(LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 8), train_cfg_dict(cfg.ppo),
+                         None, "cpu")
+
+    def frozen_mse() -> float:
+        policy = policy_from_actor(runner.alg.actor, cfg.ppo.activation)
+        hidden, predicted = torch.zeros(24, 16), []
+        for t in range(36):
+            act, hidden = policy_forward(policy, obs[t], hidden * (~starts[t]).unsqueeze(-1))
+            predicted.append(act)
+        return torch.nn.functional.mse_loss(torch.stack(predicted), actions).item()
+
+    before = frozen_mse()
+    fitted = fit_recurrent_actor(runner.alg.actor, runner.alg.critic, obs, actions, starts, epochs=60, seed=0,
+                                 sequences=8, window=5)
+    after = frozen_mse()
+    assert after < before / 4, (before, after)
+    assert after < 1.5 * fitted, (after, fitted)  # the fit saw the memory the deployed policy has
+    torch.testing.assert_close(runner.alg.critic.obs_normalizer.mean.view(-1), obs.reshape(-1, 33).mean(0),
+                               atol=1e-4, rtol=1e-4)
+
+
 def test_selection_keeps_the_best_scoring_actor_of_a_stage_and_refines_from_it(tmp_path):
     """``chain.select_every``: scores at the stage start, every K iterations and at its end; the stage keeps the
     policy of the best score (the first of equal ones), and the UAV's next stage starts from it."""
