@@ -118,12 +118,12 @@ def fit_recurrent_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: to
         loss_sum, batches = 0.0, 0
         for first in range(0, count, sequences):
             idx = order[first:first + sequences]
-            x, restart, target = actor.obs_normalizer(obs[:, idx]), keep[:, idx], actions[:, idx]
+            x, carry, target = actor.obs_normalizer(obs[:, idx]), keep[:, idx], actions[:, idx]
             hidden = torch.zeros(gru.num_layers, len(idx), gru.hidden_size, dtype=obs.dtype, device=obs.device)
             for t0 in range(0, steps, window):
                 latents = []
                 for t in range(t0, min(t0 + window, steps)):
-                    out, hidden = gru(x[t:t + 1], hidden * restart[t])
+                    out, hidden = gru(x[t:t + 1], hidden * carry[t])
                     latents.append(out[0])
                 mean = actor.mlp(torch.stack(latents))
                 if actor.distribution is not None:  # as the actor's deterministic (mean) output
