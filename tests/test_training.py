@@ -270,9 +270,10 @@ def test_a_recurrent_chain_trains_flies_frozen_teammates_and_evaluates(mode, tmp
     assert len(rows) == 4 and all(r["steps"] >= 1 for r in rows)
 
 
-def test_the_shared_policy_starts_from_the_apf_imitation_in_its_first_stage_only(tmp_path):
+@pytest.mark.parametrize("memory", [0, 8])
+def test_the_shared_policy_starts_from_the_apf_imitation_in_its_first_stage_only(tmp_path, memory):
     """``chain.imitation_steps`` with ``simultaneous_shared``: the shared actor is fitted to the APF before its
-    first stage, and only then (later stages continue from it)."""
+    first stage, and only then (later stages continue from it); a GRU actor along the demonstrated sequences."""
     from formation.chain import ChainTrainer
 
     cfg = TrainConfig()
@@ -280,12 +281,13 @@ def test_the_shared_policy_starts_from_the_apf_imitation_in_its_first_stage_only
     cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = \
         "simultaneous_shared", 0, 256, 0
     cfg.chain.imitation_steps, cfg.chain.imitation_epochs, cfg.chain.critic_warmup = 160, 5, 1
-    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env, cfg.ppo.rnn_hidden_dim = 16, 8, memory
     trainer = ChainTrainer(cfg, tmp_path / "run", progress=False)
     trainer.run()
     fitted = [json.loads((tmp_path / "run" / "stages" / s.name / "imitation.json").read_text())
               for s in trainer.stages if (tmp_path / "run" / "stages" / s.name / "imitation.json").exists()]
     assert len(fitted) == 1 and fitted[0]["samples"] == 16 * 10 * 2 and fitted[0]["mse"] < 0.05
+    assert fitted[0]["fit"] == ("sequences" if memory else "steps")
     assert not (tmp_path / "run" / "stages" / trainer.stages[1].name / "imitation.json").exists()
 
 
@@ -353,7 +355,7 @@ def test_a_recurrent_actor_is_fitted_along_apf_sequences_that_restart_with_each_
     assert obs.shape == (36, 24, 33) and actions.shape == (36, 24, 3) and starts.shape == (36, 24)
     assert starts[0].all() and starts.view(36, 8, 3).float().std(-1).max() == 0  # an env's UAVs restart together
     every_sixth = torch.arange(36) % 6 == 0  # 6-step episodes time out; an early collision shifts an env's starts
-    assert starts[every_sixth].float().mean() > 0.8 and 0.1 < starts[~every_sixth].float().mean() + 1 / 6 < 0.25
+    assert starts[every_sixth].float().mean() > 0.8 and starts[~every_sixth].float().mean() < 1 / 12
 
     pilots = Pilots(3, APF(APFConfig(), cfg.env, 8, 3, torch.device("cpu"))).assign(1, None)
     runner = StageRunner(LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 8), train_cfg_dict(cfg.ppo),
