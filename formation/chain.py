@@ -430,7 +430,8 @@ class ChainTrainer:
         obs, actions, starts = self._demonstrations
         seed = self.cfg.seed * 100_003 + stage.index
         actor, critic = runner.alg.actor, runner.alg.critic
-        if getattr(actor, "is_recurrent", False):
+        recurrent = getattr(actor, "is_recurrent", False)
+        if recurrent:
             mse = fit_recurrent_actor(actor, critic, obs, actions, starts, chain.imitation_epochs, seed=seed)
         else:
             mse = fit_actor(actor, critic, obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3),
@@ -438,7 +439,7 @@ class ChainTrainer:
         samples = obs.shape[0] * obs.shape[1]
         write_json(self.run_dir / "stages" / stage.name / "imitation.json",
                    {"samples": samples, "epochs": chain.imitation_epochs, "mse": mse,
-                    "fit": "sequences" if getattr(actor, "is_recurrent", False) else "steps"})
+                    "fit": "sequences" if recurrent else "steps"})
         if self.progress:
             tqdm.write(f"{stage.name}: fitted to {samples:,} APF samples, mse {mse:.5f} (m/s)^2")
 

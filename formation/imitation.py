@@ -54,16 +54,6 @@ def apf_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int
     return torch.stack(obs).clone(), torch.stack(actions).clone(), torch.stack(starts).clone()  # usable by autograd
 
 
-def apf_demonstrations(cfg: TrainConfig, num_envs: int, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``apf_sequences``'s samples as one batch, for a feed-forward actor.
-
-    Returns:
-        ``(obs, actions)``, shapes (steps * num_envs * N, obs_dim) and (steps * num_envs * N, 3), m/s.
-    """
-    obs, actions, _ = apf_sequences(cfg, num_envs, steps, seed)
-    return obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3)
-
-
 def fit_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor,
               epochs: int, seed: int, batch_size: int = 4096, lr: float = 1e-3) -> float:
     """Fit ``actor``'s mean output to ``actions`` (mean squared error, Adam) and return the last epoch's MSE.

@@ -311,12 +311,13 @@ def test_warm_start_begins_a_uav_from_the_policy_trained_before_it(tmp_path):
 
 def test_imitation_fits_the_apf_and_critic_warmup_freezes_only_the_actor():
     from formation.chain import ChainTrainer, StageRunner
-    from formation.imitation import apf_demonstrations, fit_actor
+    from formation.imitation import apf_sequences, fit_actor
 
     cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=40), ppo=PPOConfig(num_envs=8, num_steps_per_env=4,
                                                                                   obs_normalization=True))
-    obs, actions = apf_demonstrations(cfg, num_envs=8, steps=40, seed=3)
-    assert obs.shape == (8 * 3 * 40, 33) and actions.shape == (8 * 3 * 40, 3)
+    obs, actions, _ = apf_sequences(cfg, num_envs=8, steps=40, seed=3)
+    assert obs.shape == (40, 8 * 3, 33) and actions.shape == (40, 8 * 3, 3)
+    obs, actions = obs.reshape(-1, 33), actions.reshape(-1, 3)  # single steps, as the chain fits an MLP
     assert actions.abs().max() <= cfg.env.max_speed + 1e-6 and actions.abs().mean() > 0.05  # the APF flies
 
     pilots = Pilots(3, APF(APFConfig(), cfg.env, 8, 3, torch.device("cpu"))).assign(1, None)
