@@ -39,7 +39,7 @@ from formation.apf import APF
 from formation.config import ChainConfig, Config, PPOConfig, TrainConfig
 from formation.controllers import Pilots
 from formation.evaluate import run_episodes
-from formation.imitation import apf_sequences, fit_actor, fit_recurrent_actor
+from formation.imitation import apf_sequences, imitate
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
 from formation.policies import FrozenPolicies, PolicyError, load_policy, policy_from_actor, save_policy
@@ -420,28 +420,20 @@ class ChainTrainer:
 
     def _imitate(self, runner: StageRunner, stage: Stage) -> None:
         """Fit the fresh actor to APF demonstrations (``chain.imitation_steps``), the same ones for every UAV (and
-        for the one shared policy of ``simultaneous_shared``: the demonstrations hold every UAV's samples). A
-        recurrent actor is fitted along the demonstrated sequences, a feed-forward one on their single steps."""
+        for the one shared policy of ``simultaneous_shared``: the demonstrations hold every UAV's samples), then
+        ``chain.imitation_rounds`` DAgger rounds in which the fitted actor flies every UAV (:func:`imitate`)."""
         chain = self.cfg.chain
         if self._demonstrations is None:
             steps = max(1, math.ceil(chain.imitation_steps / self.cfg.ppo.num_envs))
             self._demonstrations = apf_sequences(self.cfg, self.cfg.ppo.num_envs, steps,
                                                  seed=self.cfg.seed * 100_003 + 50_000)
-        obs, actions, starts = self._demonstrations
         seed = self.cfg.seed * 100_003 + stage.index
-        actor, critic = runner.alg.actor, runner.alg.critic
-        recurrent = getattr(actor, "is_recurrent", False)
-        if recurrent:
-            mse = fit_recurrent_actor(actor, critic, obs, actions, starts, chain.imitation_epochs, seed=seed)
-        else:
-            mse = fit_actor(actor, critic, obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3),
-                            chain.imitation_epochs, seed=seed)
-        samples = obs.shape[0] * obs.shape[1]
-        write_json(self.run_dir / "stages" / stage.name / "imitation.json",
-                   {"samples": samples, "epochs": chain.imitation_epochs, "mse": mse,
-                    "fit": "sequences" if recurrent else "steps"})
+        note = tqdm.write if self.progress else None
+        fitted = imitate(self.cfg, runner.alg.actor, runner.alg.critic, self._demonstrations, seed, progress=note)
+        write_json(self.run_dir / "stages" / stage.name / "imitation.json", fitted)
         if self.progress:
-            tqdm.write(f"{stage.name}: fitted to {samples:,} APF samples, mse {mse:.5f} (m/s)^2")
+            tqdm.write(f"{stage.name}: fitted to {fitted['samples']:,} samples (APF demonstrations, "
+                       f"{chain.imitation_rounds} DAgger rounds), mse {fitted['mse']:.5f} (m/s)^2")
 
     @staticmethod
     def _start_critic_warmup(runner: StageRunner) -> None:

@@ -295,6 +295,12 @@ class ChainConfig:
     (``ppo.rnn_hidden_dim`` > 0) is fitted along the demonstrated episodes, its memory restarting with each."""
     imitation_epochs: int = 10
     """Passes over the demonstrations when fitting (ours)."""
+    imitation_rounds: int = 0
+    """DAgger rounds after the APF fit (ours; 0 = the APF's demonstrations only). In each, the fitted actor flies
+    every UAV of ``imitation_steps`` env steps of training episodes, the APF, stepped along the same trajectories,
+    labels each state with the action it would take there, and the fit continues on all samples gathered so far."""
+    imitation_round_epochs: int = 5
+    """Passes over all samples gathered so far after each DAgger round (ours)."""
     critic_warmup: int = 0
     """PPO iterations at the start of an imitated stage in which only the critic learns (ours)."""
     rollout_every: int = 0
@@ -526,7 +532,8 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
             raise ConfigError(f"{prefix}.order", f"names UAV {twice} twice")
         if not chain.order:
             raise ConfigError(f"{prefix}.order", "must name at least one UAV")
-    for key in ("imitation_steps", "imitation_epochs", "critic_warmup", "rollout_every", "select_every"):
+    for key in ("imitation_steps", "imitation_epochs", "imitation_rounds", "imitation_round_epochs", "critic_warmup",
+                "rollout_every", "select_every"):
         if getattr(chain, key) < 0:
             raise ConfigError(f"{prefix}.{key}", f"must be zero or positive, got {getattr(chain, key)}")
     if chain.select_every > 0 and chain.stage_eval_episodes == 0:
@@ -558,6 +565,9 @@ def validate(cfg: Config) -> None:
         if cfg.chain.mode == "simultaneous_independent" and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "is not supported with chain.mode=simultaneous_independent "
                               "(chain and simultaneous_shared fit their fresh actors): set it to 0")
+        if cfg.chain.imitation_rounds > 0 and cfg.chain.imitation_steps == 0:
+            raise ConfigError("chain.imitation_rounds", "continues the APF imitation fit: needs chain.imitation_steps "
+                              "> 0")
         if cfg.ppo.residual != "none" and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "fits an actor to the APF, which a residual policy "
                               "(ppo.residual=apf) already flies on: set it to 0")

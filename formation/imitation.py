@@ -12,16 +12,24 @@ A recurrent actor (rsl-rl ``RNNModel``, ``ppo.rnn_hidden_dim`` > 0) is fitted on
 as sequences, one per UAV of each env, by truncated backpropagation through time: its GRU state starts at zero
 at each episode's first step, as in rollouts and evaluation, and is carried (detached) from one window to the
 next.
+
+A policy fitted this way flies worse than its small error suggests: its own mistakes take it to states the APF's
+demonstrations never visit. ``chain.imitation_rounds`` adds DAgger rounds (Ross, Gordon and Bagnell, 2011): the
+fitted actor flies every UAV, the APF, stepped along the same trajectories so that its escape state follows the
+flight, labels each visited state with the action it would take there, and the fit continues on all samples so far.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
 
 from formation.apf import APF
 from formation.config import TrainConfig
-from formation.controllers import Pilots
+from formation.controllers import Controller
+from formation.policies import FrozenPolicies, policy_from_actor
 from formation.sim import ForestSim
 
 
@@ -34,35 +42,61 @@ def apf_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int
         (steps, num_envs * N), bool: True where a sequence's sample is the first step of an episode. Column
         ``e * N + n`` is UAV n of env e, as in ``sim.obs.reshape(-1, obs_dim)``.
     """
+    return _labelled_sequences(cfg, num_envs, steps, seed, pilot=None)
+
+
+def policy_sequences(cfg: TrainConfig, actor: torch.nn.Module, num_envs: int, steps: int, seed: int
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`apf_sequences` with ``actor`` (its deterministic mean, frozen) flying every UAV: the states are the
+    policy's own, each labelled with the action the APF, stepped along the same trajectory (its escape state
+    included), would take there. One DAgger round's data."""
+    policy = policy_from_actor(actor, cfg.ppo.activation)
+    pilot = FrozenPolicies(dict.fromkeys(range(cfg.env.num_uavs), policy), cfg.sim.device)
+    return _labelled_sequences(cfg, num_envs, steps, seed, pilot)
+
+
+def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, pilot: Controller | None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Every UAV flown by ``pilot`` (the APF where None) and labelled by the APF, whose state follows the flight."""
     device = torch.device(cfg.sim.device)
     n = cfg.env.num_uavs
     sim = ForestSim(cfg.env, cfg.reward, num_envs, device=device, split="train", seed=seed, auto_reset=True)
     apf = APF(cfg.apf, cfg.env, num_envs, n, device)
-    pilots = Pilots(n, apf)
     obs, actions, starts = [], [], []
     first = torch.ones(num_envs, dtype=torch.bool, device=device)
     with torch.inference_mode():
         for _ in range(steps):
-            act = pilots.actions(sim)
+            label = apf.act(sim)  # every call advances the APF's escape state along the flown trajectory
+            act = label if pilot is None else pilot.act(sim)
             obs.append(sim.obs.reshape(-1, sim.obs_dim).clone())
-            actions.append(act.reshape(-1, 3).clone())
+            actions.append(label.reshape(-1, 3).clone())
             starts.append(first.repeat_interleave(n))
             before = sim.state.episode.clone()
             sim.step(act)
             first = sim.state.episode != before
-            pilots.reset(first.nonzero().squeeze(-1))
+            restarted = first.nonzero().squeeze(-1)
+            apf.reset(restarted)
+            if pilot is not None:
+                pilot.reset(restarted)
     return torch.stack(obs).clone(), torch.stack(actions).clone(), torch.stack(starts).clone()  # usable by autograd
 
 
+def update_normalization(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor) -> None:
+    """Both models' observation normalisers take their running statistics from ``obs`` (..., obs_dim)."""
+    flat = obs.reshape(-1, obs.shape[-1])
+    for model in (actor, critic):
+        model.update_normalization(TensorDict({"policy": flat}, batch_size=[len(flat)]))
+
+
 def fit_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor,
-              epochs: int, seed: int, batch_size: int = 4096, lr: float = 1e-3) -> float:
+              epochs: int, seed: int, batch_size: int = 4096, lr: float = 1e-3, normalize: bool = True) -> float:
     """Fit ``actor``'s mean output to ``actions`` (mean squared error, Adam) and return the last epoch's MSE.
 
-    Both models' observation normalisers (rsl-rl ``MLPModel``) take their statistics from ``obs`` first, so
-    PPO continues with a normaliser that matches the fitted weights.
+    With ``normalize`` both models' observation normalisers (rsl-rl ``MLPModel``) take their statistics from
+    ``obs`` first, so PPO continues with a normaliser that matches the fitted weights.
     """
-    for model in (actor, critic):
-        model.update_normalization(TensorDict({"policy": obs}, batch_size=[len(obs)]))
+    if normalize:
+        update_normalization(actor, critic, obs)
     params = list(actor.mlp.parameters())
     optimizer = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
@@ -84,18 +118,18 @@ def fit_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor
 
 def fit_recurrent_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor,
                         starts: torch.Tensor, epochs: int, seed: int, sequences: int = 256, window: int = 25,
-                        lr: float = 1e-3) -> float:
+                        lr: float = 1e-3, normalize: bool = True) -> float:
     """Fit a recurrent actor's (rsl-rl ``RNNModel``, GRU) mean output to ``actions`` along the demonstrated
     sequences and return the last epoch's MSE.
 
     Args:
         obs, actions, starts: ``apf_sequences``'s output, (T, B, obs_dim), (T, B, 3), (T, B).
         sequences: sequences per minibatch; window: time steps per truncated-backpropagation window.
+        normalize: as in :func:`fit_actor`.
     """
     steps, count, obs_dim = obs.shape
-    flat = obs.reshape(-1, obs_dim)
-    for model in (actor, critic):
-        model.update_normalization(TensorDict({"policy": flat}, batch_size=[len(flat)]))
+    if normalize:
+        update_normalization(actor, critic, obs)
     gru = actor.rnn.rnn
     if not isinstance(gru, torch.nn.GRU):
         raise TypeError(f"the recurrent imitation fit takes a GRU actor, got {type(gru).__name__}")
@@ -125,3 +159,37 @@ def fit_recurrent_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: to
                 hidden = hidden.detach()
                 loss_sum, batches = loss_sum + loss.item(), batches + 1
     return loss_sum / max(batches, 1)
+
+
+def imitate(cfg: TrainConfig, actor: torch.nn.Module, critic: torch.nn.Module,
+            demonstrations: tuple[torch.Tensor, torch.Tensor, torch.Tensor], seed: int,
+            progress: Callable[[str], None] | None = None) -> dict:
+    """Fit ``actor`` to the APF's ``demonstrations`` (:func:`apf_sequences`), then run ``chain.imitation_rounds``
+    DAgger rounds (:func:`policy_sequences`, each continuing the fit on everything gathered so far for
+    ``chain.imitation_round_epochs``). A recurrent actor is fitted along the sequences, a feed-forward one on their
+    single steps. Returns what ``imitation.json`` records: samples, epochs, the fit and each round's mse."""
+    chain = cfg.chain
+    recurrent = bool(getattr(actor, "is_recurrent", False))
+
+    def fit(data: tuple[torch.Tensor, torch.Tensor, torch.Tensor], epochs: int, fit_seed: int) -> float:
+        obs, actions, starts = data
+        if recurrent:
+            return fit_recurrent_actor(actor, critic, obs, actions, starts, epochs, seed=fit_seed, normalize=False)
+        return fit_actor(actor, critic, obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3), epochs,
+                         seed=fit_seed, normalize=False)
+
+    update_normalization(actor, critic, demonstrations[0])
+    mse = [fit(demonstrations, chain.imitation_epochs, seed)]
+    gathered = [demonstrations]
+    envs, steps = demonstrations[0].shape[1] // cfg.env.num_uavs, demonstrations[0].shape[0]
+    for k in range(1, chain.imitation_rounds + 1):
+        if progress is not None:
+            progress(f"DAgger round {k}/{chain.imitation_rounds}: fit mse so far {mse[-1]:.5f} (m/s)^2")
+        new = policy_sequences(cfg, actor, envs, steps, seed=seed + 7_919 * k)
+        update_normalization(actor, critic, new[0])  # every sample enters the statistics once
+        gathered.append(new)
+        data = tuple(torch.cat(part, dim=1) for part in zip(*gathered, strict=True))
+        mse.append(fit(data, chain.imitation_round_epochs, seed + k))
+    samples = sum(part[0].shape[0] * part[0].shape[1] for part in gathered)
+    return {"samples": samples, "epochs": chain.imitation_epochs, "mse": mse[-1],
+            "fit": "sequences" if recurrent else "steps", "rounds": chain.imitation_rounds, "round_mse": mse}

@@ -327,6 +327,8 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["ppo.std=state", "ppo.noise_correlation=0.9"], "ppo.noise_correlation=0.9: correlates the noise of one std"),
     (["ppo.std=wide"], "ppo.std=wide: unknown value 'wide'; choose one of axis, state"),
     (["experiment=ours_imitation", "ppo.residual=apf"], "chain.imitation_steps: fits an actor to the APF"),
+    (["chain.imitation_rounds=2"], "chain.imitation_rounds=2: continues the APF imitation fit"),
+    (["experiment=ours_imitation", "chain.imitation_rounds=-1"], "chain.imitation_rounds=-1: must be zero"),
     (["experiment=ours_imitation", "chain.mode=simultaneous_independent"],
      "chain.imitation_steps: is not supported with chain.mode=simultaneous_independent"),
 ])

@@ -380,6 +380,51 @@ def test_a_recurrent_actor_is_fitted_along_apf_sequences_that_restart_with_each_
                                atol=1e-4, rtol=1e-4)
 
 
+def test_dagger_rounds_fly_the_fitted_actor_and_label_its_own_states_with_the_apf_that_follows_the_flight():
+    """``policy_sequences``: the actor flies every UAV and each state it visits carries the action of an APF stepped
+    along the same flight (its escape state included); ``imitate`` then fits on the APF's and the actor's samples."""
+    from formation.imitation import apf_sequences, imitate, policy_sequences
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=30), ppo=PPOConfig(num_envs=4, num_steps_per_env=4,
+                                                                                  obs_normalization=True))
+    cfg.apf.escape_window = 8  # so that the APF's escape mode starts within the short episodes
+    pilots = Pilots(3, APF(cfg.apf, cfg.env, 4, 3, torch.device("cpu"))).assign(1, None)
+    runner = StageRunner(LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 4), train_cfg_dict(cfg.ppo),
+                         None, "cpu")
+    actor = runner.alg.actor
+    demo = apf_sequences(cfg, num_envs=4, steps=40, seed=3)
+    obs, labels, starts = policy_sequences(cfg, actor, num_envs=4, steps=40, seed=3)
+    assert torch.equal(obs[0], demo[0][0]) and torch.equal(labels[0], demo[1][0])  # the same episodes start
+    assert not torch.allclose(obs[10], demo[0][10])  # then the untrained actor flies elsewhere than the APF
+
+    # the reference: the same episodes flown by the per-policy forward pass, an APF following them
+    policy = policy_from_actor(actor, cfg.ppo.activation)
+    sim = ForestSim(cfg.env, cfg.reward, 4, split="train", seed=3, auto_reset=True)
+    apf, fresh_differs = APF(cfg.apf, cfg.env, 4, 3, torch.device("cpu")), False
+    for t in range(40):
+        torch.testing.assert_close(obs[t], sim.obs.reshape(-1, 33))
+        label = apf.act(sim)
+        torch.testing.assert_close(labels[t], label.reshape(-1, 3))
+        fresh = APF(cfg.apf, cfg.env, 4, 3, torch.device("cpu")).act(sim)  # no memory of the flight
+        fresh_differs |= not torch.allclose(fresh, label)
+        before = sim.state.episode.clone()
+        sim.step(policy_forward(policy, sim.obs.reshape(-1, 33)).view(4, 3, 3))
+        apf.reset((sim.state.episode != before).nonzero().squeeze(-1))
+    assert fresh_differs  # some labels come from the escape mode the flight put the APF in
+    assert starts[0].all() and starts[30].all() and not starts[1:30].any()  # 30-step episodes restart together
+
+    cfg.chain.imitation_epochs, cfg.chain.imitation_rounds, cfg.chain.imitation_round_epochs = 20, 2, 10
+    td = TensorDict({"policy": obs.reshape(-1, 33)}, batch_size=[len(obs) * 12])
+    before = torch.nn.functional.mse_loss(actor(td), labels.reshape(-1, 3)).item()
+    fitted = imitate(cfg, actor, runner.alg.critic, demo, seed=0)
+    assert fitted["rounds"] == 2 and len(fitted["round_mse"]) == 3 and fitted["samples"] == 3 * 40 * 12
+    after = torch.nn.functional.mse_loss(actor(td), labels.reshape(-1, 3)).item()
+    assert after < before / 2, (before, after)  # the APF's actions off its own paths (no fit saw these states)
+    for model in (actor, runner.alg.critic):  # every gathered sample entered the statistics once
+        assert int(model.obs_normalizer.count) == fitted["samples"]
+
+
 def test_selection_keeps_the_best_scoring_actor_of_a_stage_and_refines_from_it(tmp_path):
     """``chain.select_every``: scores at the stage start, every K iterations and at its end; the stage keeps the
     policy of the best score (the first of equal ones), and the UAV's next stage starts from it."""

@@ -19,6 +19,11 @@ warm_start: false
 imitation_steps: 0
 # passes over the demonstrations when fitting, count (ours)
 imitation_epochs: 10
+# DAgger rounds after the APF fit: the fitted actor flies, the APF labels its states, the fit continues, count
+# (ours; 0 = the APF's demonstrations only)
+imitation_rounds: 0
+# passes over all samples gathered so far after each DAgger round, count (ours)
+imitation_round_epochs: 5
 # PPO iterations at the start of an imitated stage in which only the critic learns, count (ours)
 critic_warmup: 0
 # log env 0's episodes to stages/<stage>/rollouts.mcap|.rrd every K PPO iterations, count (ours; 0 = off)
