@@ -428,8 +428,12 @@ class ChainTrainer:
             self._demonstrations = apf_sequences(self.cfg, self.cfg.ppo.num_envs, steps,
                                                  seed=self.cfg.seed * 100_003 + 50_000)
         seed = self.cfg.seed * 100_003 + stage.index
-        note = tqdm.write if self.progress else None
-        fitted = imitate(self.cfg, runner.alg.actor, runner.alg.critic, self._demonstrations, seed, progress=note)
+        def note(k: int, mse: float) -> None:
+            if self.progress and chain.imitation_rounds:
+                tqdm.write(f"{stage.name}: imitation fit {k}/{chain.imitation_rounds} (0: the APF's demonstrations, "
+                           f"then DAgger rounds), mse {mse:.5f} (m/s)^2")
+
+        fitted = imitate(self.cfg, runner.alg.actor, runner.alg.critic, self._demonstrations, seed, on_fit=note)
         write_json(self.run_dir / "stages" / stage.name / "imitation.json", fitted)
         if self.progress:
             tqdm.write(f"{stage.name}: fitted to {fitted['samples']:,} samples (APF demonstrations, "

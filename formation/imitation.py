@@ -163,11 +163,12 @@ def fit_recurrent_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: to
 
 def imitate(cfg: TrainConfig, actor: torch.nn.Module, critic: torch.nn.Module,
             demonstrations: tuple[torch.Tensor, torch.Tensor, torch.Tensor], seed: int,
-            progress: Callable[[str], None] | None = None) -> dict:
+            on_fit: Callable[[int, float], None] | None = None) -> dict:
     """Fit ``actor`` to the APF's ``demonstrations`` (:func:`apf_sequences`), then run ``chain.imitation_rounds``
     DAgger rounds (:func:`policy_sequences`, each continuing the fit on everything gathered so far for
     ``chain.imitation_round_epochs``). A recurrent actor is fitted along the sequences, a feed-forward one on their
-    single steps. Returns what ``imitation.json`` records: samples, epochs, the fit and each round's mse."""
+    single steps. ``on_fit(round, mse)`` is called after each fit (round 0: the APF's demonstrations alone).
+    Returns what ``imitation.json`` records: samples, epochs, the fit and each round's mse."""
     chain = cfg.chain
     recurrent = bool(getattr(actor, "is_recurrent", False))
 
@@ -180,16 +181,18 @@ def imitate(cfg: TrainConfig, actor: torch.nn.Module, critic: torch.nn.Module,
 
     update_normalization(actor, critic, demonstrations[0])
     mse = [fit(demonstrations, chain.imitation_epochs, seed)]
+    if on_fit is not None:
+        on_fit(0, mse[-1])
     gathered = [demonstrations]
     envs, steps = demonstrations[0].shape[1] // cfg.env.num_uavs, demonstrations[0].shape[0]
     for k in range(1, chain.imitation_rounds + 1):
-        if progress is not None:
-            progress(f"DAgger round {k}/{chain.imitation_rounds}: fit mse so far {mse[-1]:.5f} (m/s)^2")
         new = policy_sequences(cfg, actor, envs, steps, seed=seed + 7_919 * k)
         update_normalization(actor, critic, new[0])  # every sample enters the statistics once
         gathered.append(new)
         data = tuple(torch.cat(part, dim=1) for part in zip(*gathered, strict=True))
         mse.append(fit(data, chain.imitation_round_epochs, seed + k))
+        if on_fit is not None:
+            on_fit(k, mse[-1])
     samples = sum(part[0].shape[0] * part[0].shape[1] for part in gathered)
     return {"samples": samples, "epochs": chain.imitation_epochs, "mse": mse[-1],
             "fit": "sequences" if recurrent else "steps", "rounds": chain.imitation_rounds, "round_mse": mse}
