@@ -1,0 +1,95 @@
+"""How well the APF imitation flies before any PPO: closed-loop success after the APF fit and each DAgger round.
+
+    python benchmarks/imitation_rounds.py                        # MLP, 4 DAgger rounds, 200 episodes of eval seed 0
+    python benchmarks/imitation_rounds.py --rounds 4 ppo.rnn_hidden_dim=64        # the same with a GRU of 64 units
+
+The shared actor is fitted as ``chain.imitation_steps`` fits it (``experiment=ours_imitation
+chain.mode=simultaneous_shared`` and any overrides given), then flies all nine UAVs, deterministic mean action, no
+heuristic, on evaluation episodes after the fit to the APF's demonstrations (round 0) and after each DAgger round
+(``chain.imitation_rounds``). Prints one row per fit: samples, the fit's mse, success with its Wilson interval and the
+failure causes. Evaluation seed 0 is the tuning seed; report on seed 2 only what was fixed without it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from formation.chain import make_frozen_pilots, train_cfg_dict  # noqa: E402
+from formation.evaluate import run_episodes  # noqa: E402
+from formation.imitation import apf_sequences, imitate  # noqa: E402
+from formation.metrics import wilson  # noqa: E402
+from formation.policies import policy_from_actor  # noqa: E402
+from runners import common  # noqa: E402
+
+
+def _models(cfg) -> tuple[torch.nn.Module, torch.nn.Module]:
+    """A fresh actor and critic as rsl-rl's runner builds them from the PPO config."""
+    from rsl_rl.models import MLPModel, RNNModel
+
+    spec = train_cfg_dict(cfg.ppo)
+    obs = TensorDict({"policy": torch.zeros(2, 33)}, batch_size=[2])
+    built = []
+    for name, out in (("actor", 3), ("critic", 1)):
+        kwargs = {k: v for k, v in spec[name].items() if k != "class_name"}
+        cls = RNNModel if spec[name]["class_name"] == "RNNModel" else MLPModel
+        built.append(cls(obs, {name: ["policy"]}, name, out, **kwargs))
+    return built[0], built[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=4, help="DAgger rounds after the APF fit")
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--eval-seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="training seed (demonstrations, DAgger episodes, init)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides of the run config")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    common.register_configs()
+    cfg = common.check_config(common.compose("run", [
+        "experiment=ours_imitation", "chain.mode=simultaneous_shared", f"chain.imitation_rounds={args.rounds}",
+        f"eval.episodes={args.episodes}", f"eval.seed={args.eval_seed}", "eval.progress=false", f"seed={args.seed}",
+        *args.overrides]))
+    torch.manual_seed(args.seed)
+    actor, critic = _models(cfg)
+    steps = max(1, -(-cfg.chain.imitation_steps // cfg.ppo.num_envs))
+    demonstrations = apf_sequences(cfg, cfg.ppo.num_envs, steps, seed=args.seed * 100_003 + 50_000)
+    per_round = demonstrations[0].shape[0] * demonstrations[0].shape[1]
+    memory = f"GRU {cfg.ppo.rnn_hidden_dim}" if cfg.ppo.rnn_hidden_dim else "MLP"
+    print(f"{memory} actor, {per_round:,} samples per fit's new data, eval split seed {args.eval_seed}, "
+          f"{args.episodes} episodes, all {cfg.env.num_uavs} UAVs fly the fitted actor")
+    print(f"{'fit':>4} {'samples':>11} {'mse':>8} {'success':>8} {'95% Wilson':>15}  failures  (seconds: fit, eval)")
+    started = time.perf_counter()
+
+    def report(k: int, mse: float) -> None:
+        fitted = time.perf_counter()
+        policy = policy_from_actor(actor, cfg.ppo.activation)
+        rows = run_episodes(cfg, make_frozen_pilots(cfg, dict.fromkeys(range(cfg.env.num_uavs), policy)))
+        wins = sum(r["success"] for r in rows)
+        lo, hi = wilson(wins, len(rows))
+        causes: dict[str, int] = {}
+        for r in rows:
+            if not r["success"]:
+                cause = "time-out" if r["timeout"] else r["collision"]
+                causes[cause] = causes.get(cause, 0) + 1
+        failures = ", ".join(f"{c} {n / len(rows):.1%}" for c, n in sorted(causes.items(), key=lambda x: -x[1]))
+        nonlocal started
+        print(f"{k:>4} {per_round * (k + 1):>11,} {mse:>8.5f} {wins / len(rows):>8.1%} "
+              f"[{lo:6.1%}, {hi:6.1%}]  {failures}  ({fitted - started:.0f}, {time.perf_counter() - fitted:.0f})",
+              flush=True)
+        started = time.perf_counter()
+
+    imitate(cfg, actor, critic, demonstrations, seed=args.seed * 100_003, on_fit=report)
+
+
+if __name__ == "__main__":
+    main()
