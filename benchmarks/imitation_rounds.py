@@ -18,30 +18,27 @@ import time
 from pathlib import Path
 
 import torch
-from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from formation.chain import make_frozen_pilots, train_cfg_dict  # noqa: E402
+from formation.apf import APF  # noqa: E402
+from formation.chain import StageRunner, make_frozen_pilots, train_cfg_dict  # noqa: E402
+from formation.controllers import Pilots  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
 from formation.imitation import apf_sequences, imitate  # noqa: E402
-from formation.metrics import wilson  # noqa: E402
+from formation.learner_env import LearnerVecEnv  # noqa: E402
+from formation.metrics import summarize  # noqa: E402
 from formation.policies import policy_from_actor  # noqa: E402
 from runners import common  # noqa: E402
 
 
 def _models(cfg) -> tuple[torch.nn.Module, torch.nn.Module]:
-    """A fresh actor and critic as rsl-rl's runner builds them from the PPO config."""
-    from rsl_rl.models import MLPModel, RNNModel
-
-    spec = train_cfg_dict(cfg.ppo)
-    obs = TensorDict({"policy": torch.zeros(2, 33)}, batch_size=[2])
-    built = []
-    for name, out in (("actor", 3), ("critic", 1)):
-        kwargs = {k: v for k, v in spec[name].items() if k != "class_name"}
-        cls = RNNModel if spec[name]["class_name"] == "RNNModel" else MLPModel
-        built.append(cls(obs, {name: ["policy"]}, name, out, **kwargs))
-    return built[0], built[1]
+    """A fresh actor and critic, built by rsl-rl's runner from the PPO config as a stage builds them."""
+    n = cfg.env.num_uavs
+    pilots = Pilots(n, APF(cfg.apf, cfg.env, 1, n, torch.device(cfg.sim.device))).assign(0, None)
+    venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 1)
+    runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, cfg.sim.device)
+    return runner.alg.actor, runner.alg.critic
 
 
 def main() -> None:
@@ -74,16 +71,12 @@ def main() -> None:
         fitted = time.perf_counter()
         policy = policy_from_actor(actor, cfg.ppo.activation)
         rows = run_episodes(cfg, make_frozen_pilots(cfg, dict.fromkeys(range(cfg.env.num_uavs), policy)))
-        wins = sum(r["success"] for r in rows)
-        lo, hi = wilson(wins, len(rows))
-        causes: dict[str, int] = {}
-        for r in rows:
-            if not r["success"]:
-                cause = "time-out" if r["timeout"] else r["collision"]
-                causes[cause] = causes.get(cause, 0) + 1
-        failures = ", ".join(f"{c} {n / len(rows):.1%}" for c, n in sorted(causes.items(), key=lambda x: -x[1]))
+        m = summarize(rows, cfg.eval.seed, cfg.env.dt)
+        lo, hi = m["success_ci95"]
+        causes = m["collision_rate"] | {"time-out": m["timeout_rate"]}
+        failures = ", ".join(f"{c} {v:.1%}" for c, v in sorted(causes.items(), key=lambda x: -x[1]) if v > 0)
         nonlocal started
-        print(f"{k:>4} {per_round * (k + 1):>11,} {mse:>8.5f} {wins / len(rows):>8.1%} "
+        print(f"{k:>4} {per_round * (k + 1):>11,} {mse:>8.5f} {m['success_rate']:>8.1%} "
               f"[{lo:6.1%}, {hi:6.1%}]  {failures}  ({fitted - started:.0f}, {time.perf_counter() - fitted:.0f})",
               flush=True)
         started = time.perf_counter()

@@ -88,15 +88,13 @@ def update_normalization(actor: torch.nn.Module, critic: torch.nn.Module, obs: t
         model.update_normalization(TensorDict({"policy": flat}, batch_size=[len(flat)]))
 
 
-def fit_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor,
-              epochs: int, seed: int, batch_size: int = 4096, lr: float = 1e-3, normalize: bool = True) -> float:
+def fit_actor(actor: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor, epochs: int, seed: int,
+              batch_size: int = 4096, lr: float = 1e-3) -> float:
     """Fit ``actor``'s mean output to ``actions`` (mean squared error, Adam) and return the last epoch's MSE.
 
-    With ``normalize`` both models' observation normalisers (rsl-rl ``MLPModel``) take their statistics from
-    ``obs`` first, so PPO continues with a normaliser that matches the fitted weights.
+    The observation normaliser is left as it is: :func:`update_normalization` first, so that PPO continues with
+    a normaliser that matches the fitted weights (:func:`imitate` does).
     """
-    if normalize:
-        update_normalization(actor, critic, obs)
     params = list(actor.mlp.parameters())
     optimizer = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
@@ -116,20 +114,18 @@ def fit_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor
 
 
 
-def fit_recurrent_actor(actor: torch.nn.Module, critic: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor,
-                        starts: torch.Tensor, epochs: int, seed: int, sequences: int = 256, window: int = 25,
-                        lr: float = 1e-3, normalize: bool = True) -> float:
+def fit_recurrent_actor(actor: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor, starts: torch.Tensor,
+                        epochs: int, seed: int, sequences: int = 256, window: int = 25, lr: float = 1e-3) -> float:
     """Fit a recurrent actor's (rsl-rl ``RNNModel``, GRU) mean output to ``actions`` along the demonstrated
     sequences and return the last epoch's MSE.
 
     Args:
         obs, actions, starts: ``apf_sequences``'s output, (T, B, obs_dim), (T, B, 3), (T, B).
         sequences: sequences per minibatch; window: time steps per truncated-backpropagation window.
-        normalize: as in :func:`fit_actor`.
+
+    The observation normaliser is left as it is, as in :func:`fit_actor`.
     """
     steps, count, obs_dim = obs.shape
-    if normalize:
-        update_normalization(actor, critic, obs)
     gru = actor.rnn.rnn
     if not isinstance(gru, torch.nn.GRU):
         raise TypeError(f"the recurrent imitation fit takes a GRU actor, got {type(gru).__name__}")
@@ -175,9 +171,8 @@ def imitate(cfg: TrainConfig, actor: torch.nn.Module, critic: torch.nn.Module,
     def fit(data: tuple[torch.Tensor, torch.Tensor, torch.Tensor], epochs: int, fit_seed: int) -> float:
         obs, actions, starts = data
         if recurrent:
-            return fit_recurrent_actor(actor, critic, obs, actions, starts, epochs, seed=fit_seed, normalize=False)
-        return fit_actor(actor, critic, obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3), epochs,
-                         seed=fit_seed, normalize=False)
+            return fit_recurrent_actor(actor, obs, actions, starts, epochs, seed=fit_seed)
+        return fit_actor(actor, obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3), epochs, seed=fit_seed)
 
     update_normalization(actor, critic, demonstrations[0])
     mse = [fit(demonstrations, chain.imitation_epochs, seed)]

@@ -311,7 +311,7 @@ def test_warm_start_begins_a_uav_from_the_policy_trained_before_it(tmp_path):
 
 def test_imitation_fits_the_apf_and_critic_warmup_freezes_only_the_actor():
     from formation.chain import ChainTrainer, StageRunner
-    from formation.imitation import apf_sequences, fit_actor
+    from formation.imitation import apf_sequences, fit_actor, update_normalization
 
     cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=40), ppo=PPOConfig(num_envs=8, num_steps_per_env=4,
                                                                                   obs_normalization=True))
@@ -326,7 +326,8 @@ def test_imitation_fits_the_apf_and_critic_warmup_freezes_only_the_actor():
     actor, critic = runner.alg.actor, runner.alg.critic
     td = TensorDict({"policy": obs}, batch_size=[len(obs)])
     before = torch.nn.functional.mse_loss(actor(td), actions).item()
-    after = fit_actor(actor, critic, obs, actions, epochs=40, seed=0, batch_size=256)
+    update_normalization(actor, critic, obs)
+    after = fit_actor(actor, obs, actions, epochs=40, seed=0, batch_size=256)
     assert after < before / 4, (before, after)  # the actor's mean now imitates the APF
     torch.testing.assert_close(actor.obs_normalizer.mean.view(-1), obs.mean(0), atol=1e-4, rtol=1e-4)
 
@@ -346,7 +347,7 @@ def test_imitation_fits_the_apf_and_critic_warmup_freezes_only_the_actor():
 def test_a_recurrent_actor_is_fitted_along_apf_sequences_that_restart_with_each_episode():
     """The GRU fit restarts the memory where an episode starts, as rollouts and the frozen policy do: the frozen
     policy, stepped along the demonstrations with its state zeroed at each start, reproduces the fitted error."""
-    from formation.imitation import apf_sequences, fit_recurrent_actor
+    from formation.imitation import apf_sequences, fit_recurrent_actor, update_normalization
 
     torch.manual_seed(0)
     cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=6), ppo=PPOConfig(num_envs=8, num_steps_per_env=4,
@@ -371,7 +372,8 @@ def test_a_recurrent_actor_is_fitted_along_apf_sequences_that_restart_with_each_
         return torch.nn.functional.mse_loss(torch.stack(predicted), actions).item()
 
     before = frozen_mse()
-    fitted = fit_recurrent_actor(runner.alg.actor, runner.alg.critic, obs, actions, starts, epochs=60, seed=0,
+    update_normalization(runner.alg.actor, runner.alg.critic, obs)
+    fitted = fit_recurrent_actor(runner.alg.actor, obs, actions, starts, epochs=60, seed=0,
                                  sequences=8, window=5)
     after = frozen_mse()
     assert after < before / 4, (before, after)
