@@ -39,7 +39,7 @@ from formation.apf import APF
 from formation.config import ChainConfig, Config, PPOConfig, TrainConfig
 from formation.controllers import Pilots
 from formation.evaluate import run_episodes
-from formation.imitation import apf_sequences, imitate
+from formation.imitation import Anchor, apf_sequences, imitate
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
 from formation.policies import FrozenPolicies, PolicyError, load_policy, policy_from_actor, save_policy
@@ -166,6 +166,18 @@ class StageRunner(OnPolicyRunner):
             super().__init__(env, train_cfg, log_dir, device)
         self.alg.storage.mini_batch_generator = MethodType(gather_once_mini_batches, self.alg.storage)
         self.on_iteration = on_iteration
+        self.anchor: Anchor | None = None
+        """``chain.anchor_lr``: the imitation step after every PPO update, or None."""
+        update = self.alg.update
+
+        def update_and_anchor() -> dict[str, float]:
+            observations = self.alg.storage.observations.flatten(0, 1) if self.anchor is not None else None
+            losses = update()
+            if self.anchor is not None:
+                losses |= self.anchor.step(observations)
+            return losses
+
+        self.alg.update = update_and_anchor
         original = self.logger.log
 
         def log(**kwargs):
@@ -293,9 +305,11 @@ class ChainTrainer:
         learners = list(range(cfg.env.num_uavs)) if stage.uav < 0 else [stage.uav]
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
         pilots = self._pilots(cfg.ppo.num_envs, learners)
+        teacher = (APF(cfg.apf, cfg.env, cfg.ppo.num_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
+                   if self.anchor_rate(stage, 0) > 0 else None)  # none where the anchor has ended
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
                              seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
-                             episode_pool=self._hard_pool())
+                             episode_pool=self._hard_pool(), teacher=teacher)
         bar = tqdm(total=self.iterations, desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]", unit="it",
                    disable=not self.progress, leave=True)
         started = time.time()
@@ -340,6 +354,10 @@ class ChainTrainer:
             warmup_until = self.cfg.chain.critic_warmup
             if done_before < warmup_until:
                 self._start_critic_warmup(runner)
+        if teacher is not None:
+            runner.anchor = Anchor(runner.alg.actor, venv, cfg.ppo.num_mini_batches, cfg.chain.anchor_epochs,
+                                   lambda it: self.anchor_rate(stage, it), seed=cfg.seed * 100_003 + stage.index,
+                                   start_iteration=done_before)
         self._trim_log(stage, done_before)
         remaining = self.iterations - done_before
         if recorder is not None and done_before % cfg.chain.rollout_every == 0:
@@ -369,6 +387,15 @@ class ChainTrainer:
             self._export(runner, learners)
         self._stage_eval(stage, stage_dir)
         write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+
+    def anchor_rate(self, stage: Stage, iteration: int) -> float:
+        """``chain.anchor_lr`` at a stage's iteration (0-based): falling linearly with the run's iterations done, 0
+        from ``chain.anchor_until`` of them on."""
+        chain = self.cfg.chain
+        if chain.anchor_lr <= 0:
+            return 0.0
+        done = (stage.index * self.iterations + iteration) / (len(self.stages) * self.iterations)
+        return chain.anchor_lr * max(0.0, 1.0 - done / chain.anchor_until)
 
     def _recorder(self, venv: LearnerVecEnv, stage: Stage) -> TrainingRecorder | None:
         """With ``chain.rollout_every`` > 0, a recorder of env 0's episodes attached to ``venv``; else None."""
@@ -583,6 +610,7 @@ class ChainTrainer:
             "samples_per_s": self.samples_per_iteration / max(iteration_time, 1e-9),
             "collect_s": info["collect_time"], "learn_s": info["learn_time"], "wall_s": elapsed,
             "action_std": float(info["action_std"].detach().mean()),
+            **(runner.anchor.last if getattr(runner, "anchor", None) is not None else {}),
         }
 
 

@@ -301,6 +301,15 @@ class ChainConfig:
     labels each state with the action it would take there, and the fit continues on all samples gathered so far."""
     imitation_round_epochs: int = 5
     """Passes over all samples gathered so far after each DAgger round (ours)."""
+    anchor_lr: float = 0.0
+    """Imitation during PPO (ours; 0 = off, the paper's: PPO alone). After every PPO update the actor's mean takes
+    ``anchor_epochs`` passes of least-squares steps (Adam, this learning rate at the start of training) toward the
+    APF's action on the states of that update's rollout, the APF stepped along the learners' own flight. The rate
+    falls linearly to 0 at ``anchor_until`` of the whole run's PPO iterations; PPO alone after that."""
+    anchor_until: float = 1.0
+    """Fraction of the run's PPO iterations (over all stages) after which ``anchor_lr`` has fallen to 0 (ours)."""
+    anchor_epochs: int = 1
+    """Passes over each rollout's samples (in ``ppo.num_mini_batches`` mini-batches) of the anchor step (ours)."""
     critic_warmup: int = 0
     """PPO iterations at the start of an imitated stage in which only the critic learns (ours)."""
     rollout_every: int = 0
@@ -533,12 +542,19 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
         if not chain.order:
             raise ConfigError(f"{prefix}.order", "must name at least one UAV")
     for key in ("imitation_steps", "imitation_epochs", "imitation_rounds", "imitation_round_epochs", "critic_warmup",
-                "rollout_every", "select_every"):
+                "rollout_every", "select_every", "anchor_epochs"):
         if getattr(chain, key) < 0:
             raise ConfigError(f"{prefix}.{key}", f"must be zero or positive, got {getattr(chain, key)}")
     if chain.select_every > 0 and chain.stage_eval_episodes == 0:
         raise ConfigError(f"{prefix}.select_every", "scores policies on the quick evaluation: needs "
                           f"{prefix}.stage_eval_episodes > 0")
+    if not chain.anchor_lr >= 0:
+        raise ConfigError(f"{prefix}.anchor_lr", f"must be zero or positive, got {chain.anchor_lr}")
+    if chain.anchor_lr > 0 and not 0 < chain.anchor_until <= 1:
+        raise ConfigError(f"{prefix}.anchor_until", f"must be in (0, 1], got {chain.anchor_until}")
+    if chain.anchor_lr > 0 and chain.anchor_epochs < 1:
+        raise ConfigError(f"{prefix}.anchor_epochs", f"must be at least 1 with {prefix}.anchor_lr > 0, got "
+                          f"{chain.anchor_epochs}")
     if not 0 <= chain.hard_fraction <= 1:
         raise ConfigError(f"{prefix}.hard_fraction", f"must be in [0, 1], got {chain.hard_fraction}")
     if chain.hard_fraction > 0 and chain.hard_screen < 1:
@@ -568,6 +584,15 @@ def validate(cfg: Config) -> None:
         if cfg.chain.imitation_rounds > 0 and cfg.chain.imitation_steps == 0:
             raise ConfigError("chain.imitation_rounds", "continues the APF imitation fit: needs chain.imitation_steps "
                               "> 0")
+        if cfg.chain.anchor_lr > 0:
+            if cfg.ppo.residual != "none":
+                raise ConfigError("chain.anchor_lr", "pulls the actor toward the APF's action, which a residual policy "
+                                  "(ppo.residual=apf) already flies on: set it to 0")
+            if cfg.ppo.rnn_hidden_dim > 0:
+                raise ConfigError("chain.anchor_lr", "is implemented for feed-forward actors only: set "
+                                  "ppo.rnn_hidden_dim=0")
+            if cfg.chain.mode == "simultaneous_independent":
+                raise ConfigError("chain.anchor_lr", "is not supported with chain.mode=simultaneous_independent")
         if cfg.ppo.residual != "none" and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "fits an actor to the APF, which a residual policy "
                               "(ppo.residual=apf) already flies on: set it to 0")

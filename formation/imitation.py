@@ -191,3 +191,63 @@ def imitate(cfg: TrainConfig, actor: torch.nn.Module, critic: torch.nn.Module,
     samples = sum(part[0].shape[0] * part[0].shape[1] for part in gathered)
     return {"samples": samples, "epochs": chain.imitation_epochs, "mse": mse[-1],
             "fit": "sequences" if recurrent else "steps", "rounds": chain.imitation_rounds, "round_mse": mse}
+
+
+class Anchor:
+    """Imitation during PPO (``chain.anchor_lr``, ours): after every PPO update, least-squares steps of the actor's
+    mean toward the teacher's actions on the states of that update's rollout.
+
+    The teacher (an APF stepped along the learners' own flight, so that its escape state follows what they did:
+    :class:`formation.learner_env.LearnerVecEnv`'s ``teacher``) labels every state the learners visit, so these are
+    DAgger's labels on PPO's own samples. The steps have their own Adam, whose learning rate ``rate(iteration)``
+    gives (0: the step is skipped, PPO alone); they move the mean's network only, not PPO's std, and none is taken
+    while the actor is frozen (``chain.critic_warmup``). A resumed stage restarts this Adam's moments.
+
+    Args:
+        actor: rsl-rl's feed-forward actor (``MLPModel``).
+        venv: the learners' VecEnv, with a teacher.
+        num_mini_batches, epochs: mini-batches per pass and passes over each rollout.
+        rate: the learning rate at a stage iteration (0-based).
+        seed: seeds the mini-batch order.
+        start_iteration: the stage iteration of the first update (a resumed stage's first).
+    """
+
+    def __init__(self, actor: torch.nn.Module, venv, num_mini_batches: int, epochs: int,
+                 rate: Callable[[int], float], seed: int, start_iteration: int = 0):
+        self.actor, self.venv, self.rate = actor, venv, rate
+        self.num_mini_batches, self.epochs = num_mini_batches, epochs
+        self.params = list(actor.mlp.parameters())
+        self.optimizer = torch.optim.Adam(self.params, lr=1e-3)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.iteration = start_iteration
+        self.last: dict[str, float] = {"anchor_lr": 0.0}
+        """What the last step did: its learning rate, and its mean squared error where it ran."""
+
+    def step(self, observations: TensorDict) -> dict[str, float]:
+        """One anchor step on ``observations``, the rollout's (steps * envs) samples in rsl-rl's storage order;
+        returns what it did (``anchor_lr``, and ``anchor_mse`` in (m/s)^2 where it ran)."""
+        labels = self.venv.take_labels().flatten(0, 1)
+        if labels.shape[0] != observations.batch_size[0]:
+            raise RuntimeError(f"{labels.shape[0]} teacher labels for {observations.batch_size[0]} rollout samples")
+        lr = self.rate(self.iteration)
+        self.iteration += 1
+        self.last = {"anchor_lr": lr}
+        if lr <= 0 or not self.params[0].requires_grad:
+            return self.last
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        n = len(labels)
+        loss_sum = 0.0
+        for _ in range(self.epochs):
+            order = torch.randperm(n, generator=self.gen).to(labels.device)
+            loss_sum = 0.0
+            for k in range(self.num_mini_batches):
+                idx = order[k * n // self.num_mini_batches:(k + 1) * n // self.num_mini_batches]
+                mean = self.actor(observations[idx])
+                loss = torch.nn.functional.mse_loss(mean, labels[idx])
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+                loss_sum += loss.item()
+        self.last["anchor_mse"] = loss_sum / self.num_mini_batches
+        return self.last

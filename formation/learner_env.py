@@ -14,7 +14,7 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from formation.config import EnvConfig, HeuristicConfig, RewardConfig
-from formation.controllers import Pilots
+from formation.controllers import Controller, Pilots
 from formation.heuristic import heuristic_scale, heuristic_velocity
 from formation.kernels import CAUSES, clip_action
 from formation.rewards import TERMS, shaping
@@ -60,11 +60,14 @@ class LearnerVecEnv(VecEnv):
         sim: a simulator to use instead of a new one.
         episode_pool: (episode keys, fraction) for the new simulator's :meth:`ForestSim.set_episode_pool`: a
             fraction of the training episodes flies those episodes (``chain.hard_fraction``); None: the stream's own.
+        teacher: a controller asked at every step for the learners' actions on the state they are about to act
+            in, its answers kept in :attr:`labels` (``chain.anchor_lr``); it flies nothing. None: no labels.
     """
 
     def __init__(self, env: EnvConfig, reward: RewardConfig, heuristic: HeuristicConfig, pilots: Pilots,
                  num_envs: int, device: str | torch.device = "cpu", seed: int = 0, compile: str = "off",
-                 sim: ForestSim | None = None, episode_pool: tuple[torch.Tensor, float] | None = None):
+                 sim: ForestSim | None = None, episode_pool: tuple[torch.Tensor, float] | None = None,
+                 teacher: Controller | None = None):
         self.learners = pilots.external
         if not self.learners:
             raise ValueError("no learner: every UAV has a controller")
@@ -85,7 +88,11 @@ class LearnerVecEnv(VecEnv):
         self.progress = 0.0
         """Fraction of the stage done, in [0, 1]: drives the heuristic's schedule."""
         self.stats = EpisodeStats(self.device)
-        self.timing = {"sim": 0.0, "teammates": 0.0}
+        self.timing = {"sim": 0.0, "teammates": 0.0} | ({"teacher": 0.0} if teacher is not None else {})
+        self.teacher = teacher
+        self.labels: list[torch.Tensor] = []
+        """The teacher's actions for the learners, one (num_envs, 3) tensor per step since the last
+        :meth:`take_labels`, rows as the observations'."""
         self._idx = torch.tensor(self.learners, device=self.device)
         self.recorder = None
         """A :class:`formation.rollouts.TrainingRecorder` of env 0's episodes, or None (off: no cost)."""
@@ -109,6 +116,10 @@ class LearnerVecEnv(VecEnv):
         if scale > 0 and self.heuristic_cfg.lam > 0:
             guide = heuristic_velocity(st.pos, st.targets, self.heuristic_cfg.lam * scale, self.heuristic_cfg.eps)
             request = request + guide[:, self._idx]
+        if self.teacher is not None:
+            t = time.perf_counter()
+            self.labels.append(self.teacher.act(sim)[:, self._idx].reshape(self.num_envs, 3).clone())
+            self.timing["teacher"] += time.perf_counter() - t
         t0 = time.perf_counter()
         full = self.pilots.actions(sim, request)
         t1 = time.perf_counter()
@@ -124,7 +135,10 @@ class LearnerVecEnv(VecEnv):
         before = (targets - start).norm(dim=-1)
         after = (targets - start - sim.params.dt * executed).norm(dim=-1)
         t2 = time.perf_counter()
-        self.pilots.reset(result.done.nonzero().squeeze(-1))
+        finished = result.done.nonzero().squeeze(-1)
+        self.pilots.reset(finished)
+        if self.teacher is not None:
+            self.teacher.reset(finished)
         self.timing["teammates"] += t1 - t0
         self.timing["sim"] += t2 - t1
         terms = result.terms[:, self._idx]
@@ -135,6 +149,13 @@ class LearnerVecEnv(VecEnv):
         dones = result.done.repeat_interleave(self.k)
         extras = {"time_outs": result.timeout.repeat_interleave(self.k), "log": self._log(result)}
         return self.get_observations(), rewards, dones, extras
+
+    def take_labels(self) -> torch.Tensor:
+        """The teacher's labels since the last call, (steps, num_envs, 3), usable by autograd; the list is emptied."""
+        if not self.labels:
+            raise RuntimeError("no labels: this env has no teacher, or took no step since the last take_labels")
+        labels, self.labels = torch.stack(self.labels), []
+        return labels.clone()
 
     def _log(self, result) -> dict:
         done = result.done

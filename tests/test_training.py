@@ -851,3 +851,90 @@ def test_a_stage_trains_with_correlated_noise():
     runner.learn(2)
     assert any(not torch.equal(b, p) for b, p in zip(before, runner.alg.actor.parameters(), strict=True))
     assert runner.alg.actor.distribution._noise.shape == (16, 3)  # the rollouts' process, one row per env
+
+
+class _ObsTeacher:
+    """A teacher whose answer is the first three numbers of each UAV's observation (the goal direction): a label
+    that shows which state it was asked on."""
+
+    name = "obs"
+
+    def __init__(self):
+        self.resets = 0
+
+    def act(self, sim: ForestSim) -> torch.Tensor:
+        return sim.obs[..., :3].clone()
+
+    def reset(self, env_ids: torch.Tensor) -> None:
+        self.resets += len(env_ids)
+
+
+def _anchored_runner(teacher, num_envs: int = 16, max_steps: int = 20):
+    from formation.imitation import Anchor
+
+    env = EnvConfig(num_uavs=3, max_steps=max_steps)
+    ppo = PPOConfig(num_envs=num_envs, num_steps_per_env=6)
+    pilots = Pilots(3, APF(APFConfig(), env, num_envs, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, num_envs, seed=5, teacher=teacher)
+    runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+    return runner, venv, lambda lr, epochs: Anchor(runner.alg.actor, venv, ppo.num_mini_batches, epochs,
+                                                   lambda it: lr, seed=0)
+
+
+def test_the_anchor_takes_the_teachers_labels_on_the_very_states_of_the_rollout():
+    from formation.imitation import Anchor
+
+    teacher = _ObsTeacher()
+    runner, venv, make = _anchored_runner(teacher, max_steps=5)
+    seen = []
+
+    class Recording(Anchor):
+        def step(self, observations):
+            seen.append((observations["policy"].clone(), torch.stack(self.venv.labels).flatten(0, 1).clone()))
+            return super().step(observations)
+
+    anchor = make(1e-3, 1)
+    runner.anchor = Recording(anchor.actor, venv, anchor.num_mini_batches, 1, anchor.rate, seed=0)
+    runner.learn(3)  # 18 steps of 5-step episodes: the teacher is reset as they end
+    assert len(seen) == 3 and venv.labels == []
+    for obs, labels in seen:
+        assert labels.shape == (6 * 16, 3)
+        torch.testing.assert_close(labels, obs[:, :3])  # label t belongs to observation t, row for row
+    assert teacher.resets > 0
+    assert runner.anchor.last["anchor_lr"] == 1e-3 and runner.anchor.last["anchor_mse"] > 0
+
+
+def test_the_anchor_pulls_the_mean_toward_the_teacher_and_stops_at_rate_zero():
+    from formation.controllers import Hover
+
+    probe = None
+    means = {}
+    for lr in (0.0, 3e-3):
+        torch.manual_seed(0)
+        runner, venv, make = _anchored_runner(Hover())
+        runner.anchor = make(lr, 5)
+        if probe is None:
+            probe = venv.get_observations()
+        actor = runner.alg.actor
+        start = [p.clone() for p in actor.mlp.parameters()]
+        runner.learn(4)
+        means[lr] = actor(probe).abs().mean().item()
+        if lr == 0.0:
+            assert "anchor_mse" not in runner.anchor.last and runner.anchor.last["anchor_lr"] == 0.0
+            assert venv.labels == []  # labels are taken, and dropped, at every update
+        assert not all(torch.equal(a, b) for a, b in zip(start, actor.mlp.parameters(), strict=True))
+    assert means[3e-3] < means[0.0] / 3, means  # Hover's label is zero: the anchored mean shrinks toward it
+
+
+def test_the_anchor_rate_falls_linearly_over_the_whole_run_and_a_stage_past_it_has_no_teacher(tmp_path):
+    from formation.chain import ChainTrainer
+
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=20), ppo=PPOConfig(num_envs=8, num_steps_per_env=4))
+    cfg.chain.order, cfg.chain.rounds, cfg.chain.steps_per_stage = [1, 0], 1, 64  # 4 stages of 2 iterations
+    cfg.chain.anchor_lr, cfg.chain.anchor_until = 1e-3, 0.5
+    trainer = ChainTrainer(cfg, tmp_path, progress=False)
+    assert trainer.iterations == 2 and len(trainer.stages) == 4
+    rates = [trainer.anchor_rate(s, it) for s in trainer.stages for it in range(2)]
+    assert rates == pytest.approx([1e-3, 0.75e-3, 0.5e-3, 0.25e-3, 0, 0, 0, 0])
+    cfg.chain.anchor_lr = 0.0
+    assert trainer.anchor_rate(trainer.stages[0], 0) == 0.0

@@ -24,6 +24,13 @@ imitation_epochs: 10
 imitation_rounds: 0
 # passes over all samples gathered so far after each DAgger round, count (ours)
 imitation_round_epochs: 5
+# imitation during PPO: learning rate of the least-squares steps toward the APF's action on each rollout's states,
+# after every PPO update, falling linearly to 0 at anchor_until, Adam lr (ours; 0 = off: PPO alone)
+anchor_lr: 0.0
+# fraction of the run's PPO iterations (all stages) at which anchor_lr has fallen to 0, fraction (ours)
+anchor_until: 1.0
+# passes over each rollout's samples in the anchor step, count (ours)
+anchor_epochs: 1
 # PPO iterations at the start of an imitated stage in which only the critic learns, count (ours)
 critic_warmup: 0
 # log env 0's episodes to stages/<stage>/rollouts.mcap|.rrd every K PPO iterations, count (ours; 0 = off)
