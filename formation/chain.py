@@ -171,10 +171,9 @@ class StageRunner(OnPolicyRunner):
         update = self.alg.update
 
         def update_and_anchor() -> dict[str, float]:
-            observations = self.alg.storage.observations.flatten(0, 1) if self.anchor is not None else None
             losses = update()
-            if self.anchor is not None:
-                losses |= self.anchor.step(observations)
+            if self.anchor is not None:  # rsl-rl's update leaves the rollout in its storage (clear() resets a cursor)
+                losses |= self.anchor.step(self.alg.storage)
             return losses
 
         self.alg.update = update_and_anchor

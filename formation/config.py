@@ -588,9 +588,6 @@ def validate(cfg: Config) -> None:
             if cfg.ppo.residual != "none":
                 raise ConfigError("chain.anchor_lr", "pulls the actor toward the APF's action, which a residual policy "
                                   "(ppo.residual=apf) already flies on: set it to 0")
-            if cfg.ppo.rnn_hidden_dim > 0:
-                raise ConfigError("chain.anchor_lr", "is implemented for feed-forward actors only: set "
-                                  "ppo.rnn_hidden_dim=0")
             if cfg.chain.mode == "simultaneous_independent":
                 raise ConfigError("chain.anchor_lr", "is not supported with chain.mode=simultaneous_independent")
         if cfg.ppo.residual != "none" and cfg.chain.imitation_steps > 0:

@@ -200,15 +200,17 @@ class Anchor:
     The teacher (an APF stepped along the learners' own flight, so that its escape state follows what they did:
     :class:`formation.learner_env.LearnerVecEnv`'s ``teacher``) labels every state the learners visit, so these are
     DAgger's labels on PPO's own samples. The steps have their own Adam, whose learning rate ``rate(iteration)``
-    gives (0: the step is skipped, PPO alone); they move the mean's network only, not PPO's std, and none is taken
-    while the actor is frozen (``chain.critic_warmup``). A resumed stage restarts this Adam's moments.
+    gives (0: the step is skipped, PPO alone); they move the mean's network only (and a recurrent actor's GRU), not
+    PPO's std, and none is taken while the actor is frozen (``chain.critic_warmup``). A resumed stage restarts this
+    Adam's moments. A feed-forward actor takes shuffled mini-batches of single steps; a recurrent one takes rsl-rl's
+    own recurrent mini-batches (whole rollout trajectories from their stored hidden states, as its PPO update does).
 
     Args:
-        actor: rsl-rl's feed-forward actor (``MLPModel``).
+        actor: rsl-rl's actor (``MLPModel``, or ``RNNModel`` with a GRU).
         venv: the learners' VecEnv, with a teacher.
         num_mini_batches, epochs: mini-batches per pass and passes over each rollout.
         rate: the learning rate at a stage iteration (0-based).
-        seed: seeds the mini-batch order.
+        seed: seeds the feed-forward mini-batch order.
         start_iteration: the stage iteration of the first update (a resumed stage's first).
     """
 
@@ -216,19 +218,38 @@ class Anchor:
                  rate: Callable[[int], float], seed: int, start_iteration: int = 0):
         self.actor, self.venv, self.rate = actor, venv, rate
         self.num_mini_batches, self.epochs = num_mini_batches, epochs
-        self.params = list(actor.mlp.parameters())
+        self.recurrent = bool(getattr(actor, "is_recurrent", False))
+        self.params = list(actor.mlp.parameters()) + (list(actor.rnn.parameters()) if self.recurrent else [])
         self.optimizer = torch.optim.Adam(self.params, lr=1e-3)
         self.gen = torch.Generator().manual_seed(seed)
         self.iteration = start_iteration
         self.last: dict[str, float] = {"anchor_lr": 0.0}
         """What the last step did: its learning rate, and its mean squared error where it ran."""
 
-    def step(self, observations: TensorDict) -> dict[str, float]:
-        """One anchor step on ``observations``, the rollout's (steps * envs) samples in rsl-rl's storage order;
-        returns what it did (``anchor_lr``, and ``anchor_mse`` in (m/s)^2 where it ran)."""
-        labels = self.venv.take_labels().flatten(0, 1)
-        if labels.shape[0] != observations.batch_size[0]:
-            raise RuntimeError(f"{labels.shape[0]} teacher labels for {observations.batch_size[0]} rollout samples")
+    def pairs(self, storage, labels: torch.Tensor):
+        """The mini-batches of one pass: (the actor's mean on them, their labels). ``storage``: rsl-rl's rollout
+        storage of the update, ``labels``: (steps, envs, 3) in its order."""
+        steps, envs = labels.shape[:2]
+        if self.recurrent:
+            batches = storage.recurrent_mini_batch_generator(self.num_mini_batches, 1)
+            for k, batch in enumerate(batches):
+                mean = self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0])
+                yield mean, labels[:, k * envs // self.num_mini_batches:(k + 1) * envs // self.num_mini_batches]
+            return
+        observations, flat = storage.observations.flatten(0, 1), labels.flatten(0, 1)
+        n = len(flat)
+        order = torch.randperm(n, generator=self.gen).to(labels.device)
+        for k in range(self.num_mini_batches):
+            idx = order[k * n // self.num_mini_batches:(k + 1) * n // self.num_mini_batches]
+            yield self.actor(observations[idx]), flat[idx]
+
+    def step(self, storage) -> dict[str, float]:
+        """One anchor step on the rollout in rsl-rl's ``storage`` (after its update, which leaves the data in
+        place); returns what it did (``anchor_lr``, and ``anchor_mse`` in (m/s)^2 where it ran)."""
+        labels = self.venv.take_labels()
+        if labels.shape[:2] != storage.observations.batch_size[:2]:
+            raise RuntimeError(f"teacher labels {tuple(labels.shape[:2])} for a rollout of "
+                               f"{tuple(storage.observations.batch_size[:2])} (steps, envs)")
         lr = self.rate(self.iteration)
         self.iteration += 1
         self.last = {"anchor_lr": lr}
@@ -236,15 +257,11 @@ class Anchor:
             return self.last
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        n = len(labels)
         loss_sum = 0.0
         for _ in range(self.epochs):
-            order = torch.randperm(n, generator=self.gen).to(labels.device)
             loss_sum = 0.0
-            for k in range(self.num_mini_batches):
-                idx = order[k * n // self.num_mini_batches:(k + 1) * n // self.num_mini_batches]
-                mean = self.actor(observations[idx])
-                loss = torch.nn.functional.mse_loss(mean, labels[idx])
+            for mean, target in self.pairs(storage, labels):
+                loss = torch.nn.functional.mse_loss(mean, target)
                 self.optimizer.zero_grad()
                 loss.backward()
                 self.optimizer.step()

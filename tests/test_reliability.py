@@ -335,7 +335,6 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["chain.anchor_lr=1e-3", "chain.anchor_until=0"], "chain.anchor_until=0: must be in (0, 1]"),
     (["chain.anchor_lr=1e-3", "chain.anchor_epochs=0"], "chain.anchor_epochs=0: must be at least 1"),
     (["experiment=ours_residual", "chain.anchor_lr=1e-3"], "chain.anchor_lr=1e-3: pulls the actor toward the APF"),
-    (["chain.anchor_lr=1e-3", "ppo.rnn_hidden_dim=16"], "chain.anchor_lr=1e-3: is implemented for feed-forward"),
     (["chain.anchor_lr=1e-3", "chain.mode=simultaneous_independent"],
      "chain.anchor_lr=1e-3: is not supported with chain.mode=simultaneous_independent"),
 ])

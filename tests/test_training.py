@@ -869,11 +869,11 @@ class _ObsTeacher:
         self.resets += len(env_ids)
 
 
-def _anchored_runner(teacher, num_envs: int = 16, max_steps: int = 20):
+def _anchored_runner(teacher, num_envs: int = 16, max_steps: int = 20, rnn_hidden_dim: int = 0):
     from formation.imitation import Anchor
 
     env = EnvConfig(num_uavs=3, max_steps=max_steps)
-    ppo = PPOConfig(num_envs=num_envs, num_steps_per_env=6)
+    ppo = PPOConfig(num_envs=num_envs, num_steps_per_env=6, rnn_hidden_dim=rnn_hidden_dim)
     pilots = Pilots(3, APF(APFConfig(), env, num_envs, 3, torch.device("cpu"))).assign(1, None)
     venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, num_envs, seed=5, teacher=teacher)
     runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
@@ -881,48 +881,61 @@ def _anchored_runner(teacher, num_envs: int = 16, max_steps: int = 20):
                                                    lambda it: lr, seed=0)
 
 
-def test_the_anchor_takes_the_teachers_labels_on_the_very_states_of_the_rollout():
+@pytest.mark.parametrize("rnn", [0, 8])
+def test_the_anchor_takes_the_teachers_labels_on_the_very_states_of_the_rollout(rnn):
+    from rsl_rl.utils import unpad_trajectories
+
     from formation.imitation import Anchor
 
     teacher = _ObsTeacher()
-    runner, venv, make = _anchored_runner(teacher, max_steps=5)
+    runner, venv, make = _anchored_runner(teacher, max_steps=5, rnn_hidden_dim=rnn)
     seen = []
 
     class Recording(Anchor):
-        def step(self, observations):
-            seen.append((observations["policy"].clone(), torch.stack(self.venv.labels).flatten(0, 1).clone()))
-            return super().step(observations)
+        def step(self, storage):
+            labels = torch.stack(self.venv.labels)
+            obs = storage.observations["policy"]
+            seen.append((obs.clone(), labels.clone()))
+            if self.recurrent:  # rsl-rl's recurrent mini-batches, paired with their labels
+                batches = storage.recurrent_mini_batch_generator(self.num_mini_batches, 1)
+                for batch, (_, target) in zip(batches, self.pairs(storage, labels), strict=True):
+                    torch.testing.assert_close(unpad_trajectories(batch.observations, batch.masks)["policy"][..., :3],
+                                               target)
+            return super().step(storage)
 
     anchor = make(1e-3, 1)
     runner.anchor = Recording(anchor.actor, venv, anchor.num_mini_batches, 1, anchor.rate, seed=0)
+    assert runner.anchor.recurrent == bool(rnn)
     runner.learn(3)  # 18 steps of 5-step episodes: the teacher is reset as they end
     assert len(seen) == 3 and venv.labels == []
     for obs, labels in seen:
-        assert labels.shape == (6 * 16, 3)
-        torch.testing.assert_close(labels, obs[:, :3])  # label t belongs to observation t, row for row
+        assert labels.shape == (6, 16, 3)
+        torch.testing.assert_close(labels, obs[..., :3])  # label t belongs to observation t, row for row
     assert teacher.resets > 0
     assert runner.anchor.last["anchor_lr"] == 1e-3 and runner.anchor.last["anchor_mse"] > 0
 
 
-def test_the_anchor_pulls_the_mean_toward_the_teacher_and_stops_at_rate_zero():
+@pytest.mark.parametrize("rnn", [0, 8])
+def test_the_anchor_pulls_the_mean_toward_the_teacher_and_stops_at_rate_zero(rnn):
     from formation.controllers import Hover
 
     probe = None
     means = {}
     for lr in (0.0, 3e-3):
         torch.manual_seed(0)
-        runner, venv, make = _anchored_runner(Hover())
+        runner, venv, make = _anchored_runner(Hover(), rnn_hidden_dim=rnn)
         runner.anchor = make(lr, 5)
         if probe is None:
             probe = venv.get_observations()
         actor = runner.alg.actor
-        start = [p.clone() for p in actor.mlp.parameters()]
+        start = [p.clone() for p in actor.parameters()]
         runner.learn(4)
+        actor.reset()
         means[lr] = actor(probe).abs().mean().item()
         if lr == 0.0:
             assert "anchor_mse" not in runner.anchor.last and runner.anchor.last["anchor_lr"] == 0.0
             assert venv.labels == []  # labels are taken, and dropped, at every update
-        assert not all(torch.equal(a, b) for a, b in zip(start, actor.mlp.parameters(), strict=True))
+        assert not all(torch.equal(a, b) for a, b in zip(start, actor.parameters(), strict=True))
     assert means[3e-3] < means[0.0] / 3, means  # Hover's label is zero: the anchored mean shrinks toward it
 
 
