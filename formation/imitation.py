@@ -17,6 +17,9 @@ A policy fitted this way flies worse than its small error suggests: its own mist
 demonstrations never visit. ``chain.imitation_rounds`` adds DAgger rounds (Ross, Gordon and Bagnell, 2011): the
 fitted actor flies every UAV, the APF, stepped along the same trajectories so that its escape state follows the
 flight, labels each visited state with the action it would take there, and the fit continues on all samples so far.
+
+``chain.anchor_lr`` keeps the imitation going during PPO (:class:`Anchor`): after every PPO update, least-squares
+steps pull the actor's mean toward the APF's actions on the states of that update's rollout.
 """
 
 from __future__ import annotations
