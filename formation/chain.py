@@ -342,6 +342,7 @@ class ChainTrainer:
             _load_checkpoint(runner, checkpoint)
             done_before = runner.current_learning_iteration + 1
             bar.update(done_before)
+            venv.progress = done_before / self.iterations  # the heuristic's schedule goes on where it stopped
         elif previous is not None:
             _load_checkpoint(runner, previous, load_cfg={"actor": True, "critic": True, "optimizer": True})
         if checkpoint is None and previous is None and self.residual:
@@ -508,7 +509,7 @@ class ChainTrainer:
         started = time.time()
         recorder = self._recorder(venv, stage)
         for done in range(done_before + 1, self.iterations + 1):
-            venv.progress = done / self.iterations
+            venv.progress = (done - 1) / self.iterations  # of the stage before this iteration, as in _run_stage
             if recorder is not None and (done - 1) % cfg.chain.rollout_every == 0:
                 recorder.arm()
             info = group.iteration()

@@ -35,12 +35,15 @@ class EpisodeStats:
         self.timeouts = 0
         self.term_sums = torch.zeros(len(TERMS), device=self.device)
         self.length_sum = 0
+        self.scale_sum = 0.0  # the heuristic's schedule multiplier, summed over the steps taken
+        self.steps = 0
 
     def take(self) -> dict:
         n = max(self.episodes, 1)
         row = {"episodes": self.episodes, "success_rate": self.successes / n if self.episodes else None,
                "timeout_rate": self.timeouts / n if self.episodes else None,
-               "episode_length": self.length_sum / n if self.episodes else None}
+               "episode_length": self.length_sum / n if self.episodes else None,
+               "heuristic_scale": self.scale_sum / self.steps if self.steps else None}
         row.update({f"collision_{c}": v / n if self.episodes else None for c, v in self.causes.items()})
         row.update({t: float(v) / n if self.episodes else None for t, v in zip(TERMS, self.term_sums, strict=True)})
         self.clear()
@@ -113,6 +116,8 @@ class LearnerVecEnv(VecEnv):
         sim, st = self.sim, self.sim.state
         request = actions.view(sim.num_envs, self.k, 3)
         scale = heuristic_scale(self.heuristic_cfg, self.progress)
+        self.stats.scale_sum += scale
+        self.stats.steps += 1
         if scale > 0 and self.heuristic_cfg.lam > 0:
             guide = heuristic_velocity(st.pos, st.targets, self.heuristic_cfg.lam * scale, self.heuristic_cfg.eps)
             request = request + guide[:, self._idx]

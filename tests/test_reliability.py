@@ -228,8 +228,11 @@ def test_killed_between_stages_twice_resumes_to_the_uninterrupted_policies(runs,
 
 
 def test_killed_inside_stages_resumes_from_checkpoints_and_completes(tmp_path):
-    """Inside the first stage (before any stage has finished) and inside a refinement stage."""
+    """Inside the first stage (before any stage has finished) and inside a refinement stage. The heuristic's
+    linear decay goes on where the kill stopped it: each iteration's scale, as the learner's env applied it, is
+    1 - (iteration - 1) / 8 in the resumed stages too."""
     run_dir = tmp_path / "run"
+    decay = [*LONG_STAGES, "heuristic=linear_decay"]
 
     def inside(stage: int) -> Callable[[], bool]:
         def reached() -> bool:
@@ -239,16 +242,19 @@ def test_killed_inside_stages_resumes_from_checkpoints_and_completes(tmp_path):
         return reached
 
     for i, stage in enumerate((0, 2)):
-        proc = train(run_dir, *LONG_STAGES, *(["resume=true"] if i else []))
+        proc = train(run_dir, *decay, *(["resume=true"] if i else []))
         kill_when(proc, inside(stage), f"inside stage {stage}")
         assert_nothing_half_written(run_dir)
         assert finished(run_dir) == list(range(stage))  # a resumable run from the first moment on
         if stage == 0:  # without resume=true: refused, nothing touched
-            code, _, err = finish(train(run_dir, *LONG_STAGES))
+            code, _, err = finish(train(run_dir, *decay))
             one_line_exit_2(code, err, "already holds a run")
-    code, _, err = finish(train(run_dir, *LONG_STAGES, "resume=true"))
+    code, _, err = finish(train(run_dir, *decay, "resume=true"))
     assert code == 0, err[-3000:]
     assert_complete(run_dir)
+    rows = [json.loads(line) for line in (run_dir / "train.jsonl").read_text().splitlines()]
+    scales = [(r["stage"], r["iteration"], r["heuristic_scale"]) for r in rows]
+    assert all(abs(scale - (1 - (it - 1) / 8)) < 1e-9 for _, it, scale in scales), scales
 
 
 def test_killed_during_the_final_evaluation_resumes_it(runs, tmp_path):

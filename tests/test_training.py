@@ -236,10 +236,13 @@ def test_resume_without_a_run_is_a_clear_error(tmp_path):
 
 @pytest.mark.parametrize("mode", ["simultaneous_shared", "simultaneous_independent"])
 def test_simultaneous_baselines_spend_the_chain_budget(mode, tmp_path):
+    """And their heuristic follows its schedule as the chain's does: iteration i (1-based) of a stage's n flies
+    at 1 - (i - 1) / n of lambda with ``linear_decay``."""
     from formation.chain import ChainTrainer
 
     cfg = TrainConfig()
     cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.heuristic.schedule = "linear_decay"
     cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, 512, 0
     cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
     chain_cfg = TrainConfig(env=cfg.env, chain=type(cfg.chain)(rounds=0, steps_per_stage=512), ppo=cfg.ppo)
@@ -249,6 +252,9 @@ def test_simultaneous_baselines_spend_the_chain_budget(mode, tmp_path):
     chain = ChainTrainer(chain_cfg, tmp_path / "chain", progress=False)
     assert rows[-1]["total_learner_steps"] == len(chain.stages) * chain.iterations * chain.samples_per_iteration
     assert set(trainer.policies()) == {0, 1}
+    scales = [(r["iteration"], r["heuristic_scale"]) for r in rows]
+    assert all(abs(s - (1 - (i - 1) / trainer.iterations)) < 1e-9 for i, s in scales) and trainer.iterations > 1, \
+        scales
 
 
 @pytest.mark.parametrize("mode", ["chain", "simultaneous_shared"])
