@@ -115,13 +115,16 @@ def distribution_cfg(ppo: PPOConfig) -> dict:
     """rsl-rl's action distribution for ``ppo.std``: one learned std per axis (rsl-rl's Gaussian, its
     log-probability and entropy computed per axis: :class:`formation.noise.AxisGaussianDistribution`), or a log std
     output per state (its std head starts at zero weights and ``log(init_std)`` bias: ``init_std`` in every state);
-    with ``ppo.noise_correlation`` the per-axis Gaussian whose rollout noise is correlated in time."""
+    with ``ppo.noise_correlation`` the per-axis Gaussian whose rollout noise is correlated in time. ``ppo.min_std``
+    > 0 sets the lower end of rsl-rl's ``std_range``, which each of them clamps its std to."""
+    floor = {"std_range": [ppo.min_std, 1e6]} if ppo.min_std > 0 else {}
     if ppo.std == "state":
-        return {"class_name": "HeteroscedasticGaussianDistribution", "init_std": ppo.init_std, "std_type": "log"}
+        return {"class_name": "HeteroscedasticGaussianDistribution", "init_std": ppo.init_std, "std_type": "log",
+                **floor}
     if ppo.noise_correlation > 0:
         return {"class_name": "formation.noise:CorrelatedGaussianDistribution", "init_std": ppo.init_std,
-                "correlation": ppo.noise_correlation}
-    return {"class_name": "formation.noise:AxisGaussianDistribution", "init_std": ppo.init_std}
+                "correlation": ppo.noise_correlation, **floor}
+    return {"class_name": "formation.noise:AxisGaussianDistribution", "init_std": ppo.init_std, **floor}
 
 
 def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num_epochs: int = 8

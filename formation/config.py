@@ -243,6 +243,9 @@ class PPOConfig:
     """Exploration std: axis (the paper's and rsl-rl's default: one learned std per action axis, the same in
     every state) or state (ours: the actor also outputs a log std per state, rsl-rl's
     ``HeteroscedasticGaussianDistribution``, so it can explore more where it is stuck)."""
+    min_std: float = 0.0
+    """Floor on the exploration std, m/s (ours; 0 = rsl-rl's 1e-6): the std is clamped to it in rollouts and updates,
+    so it cannot collapse below it (rsl-rl's ``std_range``)."""
     noise_correlation: float = 0.0
     """Correlation of the exploration noise from one rollout step to the next, in [0, 1) (ours; 0 = independent
     per step, the paper's and rsl-rl's): an AR(1) process with the same N(mean, std) per step, so a deviation lasts
@@ -510,6 +513,9 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
     if ppo.observe_base and ppo.residual == "none":
         raise ConfigError(f"{prefix}.observe_base", "observes the base a residual policy flies on: it needs "
                           f"{prefix}.residual=apf")
+    if not 0.0 <= ppo.min_std <= ppo.init_std:
+        raise ConfigError(f"{prefix}.min_std", f"must be in [0, {prefix}.init_std = {ppo.init_std}] (0 = no floor), "
+                          f"got {ppo.min_std}")
     if not 0.0 <= ppo.noise_correlation < 1.0:
         raise ConfigError(f"{prefix}.noise_correlation", f"must be in [0, 1), got {ppo.noise_correlation}")
     if ppo.noise_correlation > 0 and ppo.std != "axis":

@@ -330,6 +330,8 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
      "ppo.residual_from_step=500: must be below env.max_steps"),
     (["experiment=ours_residual", "ppo.residual_from_step=-1"], "ppo.residual_from_step=-1: must be zero"),
     (["ppo.noise_correlation=1.0"], "ppo.noise_correlation=1.0: must be in [0, 1)"),
+    (["ppo.min_std=-0.1"], "ppo.min_std=-0.1: must be in [0, ppo.init_std = 1.0]"),
+    (["experiment=ours", "ppo.min_std=0.5"], "ppo.min_std=0.5: must be in [0, ppo.init_std = 0.3]"),
     (["ppo.std=state", "ppo.noise_correlation=0.9"], "ppo.noise_correlation=0.9: correlates the noise of one std"),
     (["ppo.std=wide"], "ppo.std=wide: unknown value 'wide'; choose one of axis, state"),
     (["experiment=ours_imitation", "ppo.residual=apf"], "chain.imitation_steps: fits an actor to the APF"),

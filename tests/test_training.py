@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -957,3 +958,48 @@ def test_the_anchor_rate_falls_linearly_over_the_whole_run_and_a_stage_past_it_h
     assert rates == pytest.approx([1e-3, 0.75e-3, 0.5e-3, 0.25e-3, 0, 0, 0, 0])
     cfg.chain.anchor_lr = 0.0
     assert trainer.anchor_rate(trainer.stages[0], 0) == 0.0
+
+
+@pytest.mark.parametrize("kind", ["axis", "correlated", "state"])
+def test_min_std_floors_the_exploration_std_of_every_distribution(kind):
+    """``ppo.min_std``: a std parameter pushed below the floor acts as the floor, in samples, log-probabilities
+    and the std rsl-rl reports; without the floor it is what the parameter says."""
+    obs = TensorDict({"policy": torch.randn(256, 33)}, batch_size=[256])
+    stds = {}
+    for floor in (0.0, 0.2):
+        ppo = PPOConfig(init_std=0.5, min_std=floor, std="state" if kind == "state" else "axis",
+                        noise_correlation=0.9 if kind == "correlated" else 0.0)
+        cfg = train_cfg_dict(ppo)["actor"]
+        cfg.pop("class_name")
+        actor = MLPModel(obs, {"actor": ["policy"]}, "actor", 3, **cfg)
+        with torch.no_grad():  # the std collapsed to 0.01 m/s
+            if kind == "state":
+                [m for m in actor.mlp.modules() if isinstance(m, torch.nn.Linear)][-1].bias[3:].fill_(math.log(0.01))
+            else:
+                actor.distribution.std_param.fill_(0.01)
+            actions = actor(obs, stochastic_output=True)
+            mean = actor(obs)
+        stds[floor] = actor.output_std
+        expected = torch.distributions.Normal(mean, stds[floor]).log_prob(actions).sum(-1)
+        torch.testing.assert_close(actor.get_output_log_prob(actions), expected)
+        assert abs(float((actions - mean).std()) - float(stds[floor].mean())) < 0.1 * float(stds[floor].mean())
+    torch.testing.assert_close(stds[0.0], torch.full((256, 3), 0.01))
+    torch.testing.assert_close(stds[0.2], torch.full((256, 3), 0.2))
+
+
+def test_a_stage_pushed_to_shrink_its_std_stops_at_min_std():
+    """A negative entropy coefficient drives the std down in a few updates; with ``ppo.min_std`` the std the
+    learner explores with stays at the floor."""
+    env = EnvConfig(num_uavs=3, max_steps=20)
+    final = {}
+    for floor in (0.0, 0.25):
+        pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
+        venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
+        ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=2, num_learning_epochs=4, init_std=0.3,
+                        min_std=floor, entropy_coef=-1.0, learning_rate=0.05, schedule="fixed")
+        runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+        runner.learn(3)
+        runner.alg.actor(venv.get_observations(), stochastic_output=True)
+        final[floor] = runner.alg.actor.output_std.detach()
+    assert float(final[0.0].max()) < 0.2  # it does shrink without the floor
+    torch.testing.assert_close(final[0.25], torch.full_like(final[0.25], 0.25))

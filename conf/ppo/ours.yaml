@@ -33,6 +33,8 @@ activation: relu
 init_std: 0.3
 # exploration std: axis (one learned std per action axis) | state (the actor outputs a log std per state) (ours: axis)
 std: axis
+# floor on the exploration std, m/s, in [0, init_std] (ours: 0, no floor)
+min_std: 0.0
 # correlation of the exploration noise from one rollout step to the next, in [0, 1) (ours: 0)
 noise_correlation: 0.0
 # empirical observation normalisation, bool (ours: on)

@@ -33,6 +33,8 @@ activation: relu
 init_std: 1.0
 # exploration std: axis (one learned std per action axis) | state (the actor outputs a log std per state) (paper: a Gaussian policy; rsl-rl's default, axis)
 std: axis
+# floor on the exploration std, m/s, in [0, init_std] (paper: none; 0 = rsl-rl's 1e-6)
+min_std: 0.0
 # correlation of the exploration noise from one rollout step to the next, in [0, 1) (paper: 0, independent per step)
 noise_correlation: 0.0
 # empirical observation normalisation, bool (ours)
