@@ -345,7 +345,6 @@ class ChainTrainer:
             _load_checkpoint(runner, checkpoint)
             done_before = runner.current_learning_iteration + 1
             bar.update(done_before)
-            venv.progress = done_before / self.iterations  # the heuristic's schedule goes on where it stopped
         elif previous is not None:
             _load_checkpoint(runner, previous, load_cfg={"actor": True, "critic": True, "optimizer": True})
         if checkpoint is None and previous is None and self.residual:
@@ -362,6 +361,7 @@ class ChainTrainer:
                                    lambda it: self.anchor_rate(stage, it), seed=cfg.seed * 100_003 + stage.index,
                                    start_iteration=done_before)
         self._trim_log(stage, done_before)
+        venv.progress = done_before / self.iterations  # a resumed stage's heuristic schedule goes on where it stopped
         remaining = self.iterations - done_before
         if recorder is not None and done_before % cfg.chain.rollout_every == 0:
             recorder.arm()
