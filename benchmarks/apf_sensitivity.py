@@ -17,10 +17,12 @@ import sys
 import time
 from pathlib import Path
 
+import pandas as pd
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from analysis.stats import trade  # noqa: E402
 from formation.chain import make_frozen_pilots  # noqa: E402
 from formation.config import ConfigError  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
@@ -39,15 +41,22 @@ def _parse(change: str) -> tuple[str, float]:
         raise SystemExit(f"error: a change is GAIN=FACTOR (e.g. k_slot=1.01), got {change!r}") from None
 
 
-def successes(overrides: list[str]) -> tuple[dict[int, bool], float]:
-    """Success per episode of the APF under ``overrides`` (Hydra), and the seconds it took."""
+def episodes(overrides: list[str]) -> tuple[pd.DataFrame, float]:
+    """The APF's episodes under ``overrides`` (Hydra), as ``analysis.stats`` pairs them, and the seconds they took."""
     try:
         cfg = common.check_config(common.compose("evaluate", ["controller=apf", *overrides]))
     except ConfigError as err:
         raise SystemExit(f"error: {err}") from None
     start = time.perf_counter()
     rows = run_episodes(cfg, make_frozen_pilots(cfg, {}))
-    return {r["episode"]: bool(r["success"]) for r in rows}, time.perf_counter() - start
+    return pd.DataFrame(rows).rename(columns={"seed": "eval_seed"}), time.perf_counter() - start
+
+
+def _row(label: str, gain: str, frame: pd.DataFrame, seconds: float, rescued: object, broken: object) -> str:
+    wins, n = int(frame["success"].sum()), len(frame)
+    lo, hi = wilson(wins, n)
+    return (f"| {label} | {gain} | {wins / n:.1%} | [{lo:.1%}, {hi:.1%}] | {rescued} | {broken} | "
+            f"{seconds:.0f} |")
 
 
 def main() -> None:
@@ -59,27 +68,23 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     common.register_configs()
-    changes = [_parse(c) for c in args.changes]
     base = [f"eval.episodes={args.episodes}", f"eval.seed={args.eval_seed}", "eval.progress=false"]
-    tuned_cfg = common.check_config(common.compose("evaluate", ["controller=apf", *base]))
-    tuned, seconds = successes(base)
-    wins = sum(tuned.values())
-    lo, hi = wilson(wins, len(tuned))
+    apf = common.check_config(common.compose("evaluate", ["controller=apf", *base])).apf
+    gains = []
+    for name, factor in map(_parse, args.changes):
+        if not hasattr(apf, name) or isinstance(getattr(apf, name), bool):
+            raise SystemExit(f"error: apf.{name} is not a gain of the APF config")
+        gains.append((name, factor, f"{getattr(apf, name) * factor:.6g}"))  # as typed: 1.2 x 0.999 is 1.1988
+    tuned, seconds = episodes(base)
     print(f"# APF sensitivity: eval split seed {args.eval_seed}, {len(tuned)} episodes, {args.threads} threads")
     print("| APF change | gain | success | 95% Wilson | rescued | broken | seconds |")
     print("|---|---:|---:|---|---:|---:|---:|")
-    print(f"| none (tuned) | - | {wins / len(tuned):.1%} | [{lo:.1%}, {hi:.1%}] | - | - | {seconds:.0f} |", flush=True)
-    for name, factor in changes:
-        if not hasattr(tuned_cfg.apf, name) or isinstance(getattr(tuned_cfg.apf, name), bool):
-            raise SystemExit(f"error: apf.{name} is not a gain of the APF config")
-        gain = f"{getattr(tuned_cfg.apf, name) * factor:.6g}"  # as typed on a command line: 1.2 x 0.999 is 1.1988
-        other, seconds = successes([*base, f"apf.{name}={gain}"])
-        rescued = sum(other[k] and not tuned[k] for k in tuned)
-        broken = sum(tuned[k] and not other[k] for k in tuned)
-        won = sum(other.values())
-        lo, hi = wilson(won, len(other))
-        print(f"| `{name}` x {factor:g} | {gain} | {won / len(other):.1%} | [{lo:.1%}, {hi:.1%}] | {rescued} "
-              f"| {broken} | {seconds:.0f} |", flush=True)
+    print(_row("none (tuned)", "-", tuned, seconds, "-", "-"), flush=True)
+    for name, factor, gain in gains:
+        other, seconds = episodes([*base, f"apf.{name}={gain}"])
+        t = trade(other, tuned)
+        print(_row(f"`{name}` x {factor:g}", gain, other, seconds, t["rescued"], t["base_successes"] - t["kept"]),
+              flush=True)
 
 
 if __name__ == "__main__":
