@@ -793,7 +793,8 @@ class RrdWriter:
     Bulk data goes through ``send_columns`` on the timelines ``step`` (sequence) and ``time`` (duration, s).
     Size: every chunk row costs about 28 bytes (row id, two time values, list offsets), so an episode has as
     few chunks and rows as its content allows: 5 static chunks (trees, targets, trail, UAV colours, formation
-    points) and 3 temporal ones (UAV positions, the leader's transform, the five scalar series in one entity).
+    points) and 3 temporal ones (UAV positions, the leader's transform up to the step it stops, the five scalar
+    series in one entity).
     """
 
     def __init__(self, path: Path, world: World, first_episode: int | None = 0, recording_id: str | None = None):
@@ -861,7 +862,11 @@ class RrdWriter:
         sizes = np.full(s + 1, n)
         rec.send_columns(f"{root}/uavs", indexes=full,
                          columns=rr.Points3D.columns(positions=ep.position.reshape(-1, 3)).partition(sizes))
-        rec.send_columns(f"{root}/formation", indexes=full, columns=rr.Transform3D.columns(translation=ep.leader))
+        # the leader stops at its target: its rows end at the last step it moved (latest-at shows it there after)
+        moved = np.flatnonzero(np.any(ep.leader[1:] != ep.leader[:-1], axis=-1))
+        last = int(moved[-1]) + 1 if len(moved) else 0
+        rec.send_columns(f"{root}/formation", indexes=self._index(0, last),
+                         columns=rr.Transform3D.columns(translation=ep.leader[: last + 1]))
         if s == 0:
             return
         # values rounded to float16 precision: float64 with zero low mantissa bytes, which the rrd's LZ4 compresses

@@ -361,3 +361,36 @@ def test_values_that_do_not_fit_mid_episode_keep_every_step_in_order(tmp_path):
     assert states[s + 1 + 8]["position"][0][0] == pytest.approx(1234.5)
     assert states[-1]["terms"][1][3] == pytest.approx(-5000.0)
     assert np.allclose(states[s + 1 + 9]["position"], eps[1].position[9], atol=6e-4)
+
+
+def test_rrd_leader_rows_end_where_it_stops(tmp_path):
+    """The leader's transform has one row per step up to the last step it moved, the same translations; a leader
+    that moves to the end has a row at every step."""
+    from rerun.chunk import RrdReader
+
+    from formation.config import EnvConfig
+    from formation.rollouts import Episode, RrdWriter, World
+
+    rng = np.random.default_rng(2)
+    n, s = 3, 40
+    leaders = [np.cumsum(np.full((s + 1, 3), 0.04), axis=0), np.cumsum(np.full((s + 1, 3), 0.04), axis=0)]
+    leaders[0][11:] = leaders[0][10]  # stops at step 10
+    eps = [Episode(episode=k, seed=0, split="eval", trees=rng.uniform(0, 6, (5, 2)), targets=rng.normal(size=(n, 3)),
+                   offsets=rng.normal(size=(n, 3)), leader_target=np.zeros(3), controllers=["apf"] * n,
+                   position=rng.normal(size=(s + 1, n, 3)), velocity=rng.normal(size=(s + 1, n, 3)),
+                   leader=leader, terms=rng.normal(size=(s + 1, n, 4)), cause=np.zeros((s + 1, n), np.int64),
+                   row={"steps": s}, reached=np.zeros(n, bool)) for k, leader in enumerate(leaders)]
+    writer = RrdWriter(tmp_path / "x.rrd", World.from_env(EnvConfig()))
+    writer.write(eps)
+    writer.close()
+    found = {}
+    for chunk in RrdReader(str(tmp_path / "x.rrd")).stream():
+        batch = chunk.to_record_batch()
+        names = [c for c in batch.schema.names if c.endswith("translation")]
+        if str(chunk.entity_path).endswith("/formation") and names and "step" in batch.schema.names:
+            found[str(chunk.entity_path)] = (batch.column("step").to_pylist(),
+                                             np.array([v[0] for v in batch.column(names[0]).to_pylist()]))
+    for k, last in ((0, 10), (1, s)):
+        steps, translation = found[f"/episodes/{k:04d}/formation"]
+        assert steps == list(range(last + 1))
+        assert np.allclose(translation, leaders[k][: last + 1], atol=1e-6)
