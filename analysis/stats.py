@@ -263,6 +263,50 @@ def first_to_collide(steps: pd.DataFrame) -> pd.DataFrame:
     return hit[hit["step"] == first][["episode", "uav", "step"]].reset_index(drop=True)
 
 
+def slots_near_trees(steps: pd.DataFrame, trees: dict[int, np.ndarray], tree_radius: float, uav_radius: float,
+                     near: float = 0.2) -> dict:
+    """How far UAVs fly from their formation slots near trees, and where the slot was when a UAV hit a tree.
+
+    ``steps`` and ``trees`` are a rollouts table's (``load_rollouts(...)``); a UAV's clearance is its horizontal
+    distance to a tree axis less both radii (m). Returns the median slot error |p - p_des| over all steps and over
+    the steps where the UAV is within ``near`` m of a tree; and, at the first collision of each episode, for every
+    UAV that collided within ``uav_radius`` of a tree surface: how many (``tree_hits``), the median clearance of
+    its slot from that tree (``slot_clearance``), the share of those slots inside the collision distance
+    (``slot_inside``: a slot that the UAV cannot hold without hitting the tree) and the median slot error over the
+    10 steps before the hit (``error_before``)."""
+    hits: dict[int, list[tuple[int, int]]] = {}
+    for row in first_to_collide(steps).itertuples():
+        hits.setdefault(row.episode, []).append((row.uav, row.step))
+    errors, near_errors, slot_clear, before = [], [], [], []
+    for episode, g in steps.groupby("episode"):
+        axes = np.asarray(trees.get(episode, np.zeros((0, 2))), float).reshape(-1, 2)
+        pos = g[["x", "y"]].to_numpy(float)
+        error = g["error"].to_numpy(float)
+        errors.append(error)
+        if not len(axes):
+            continue
+        clear = np.linalg.norm(pos[:, None] - axes[None], axis=-1) - tree_radius - uav_radius  # (rows, trees)
+        near_errors.append(error[clear.min(-1) < near])
+        for uav, step in hits.get(episode, []):
+            at = np.flatnonzero((g["uav"].to_numpy() == uav) & (g["step"].to_numpy() == step))[0]
+            tree = int(clear[at].argmin())
+            if clear[at, tree] > uav_radius:  # collided with a UAV or the ground, not near a tree
+                continue
+            slot = g[["x_des", "y_des"]].to_numpy(float)[at]
+            slot_clear.append(float(np.linalg.norm(slot - axes[tree]) - tree_radius - uav_radius))
+            mine = (g["uav"].to_numpy() == uav) & g["step"].between(step - 10, step).to_numpy()
+            before.append(float(np.median(error[mine])))
+    def median(values) -> float:
+        return float(np.median(values)) if len(values) else math.nan
+
+    near_all = np.concatenate(near_errors) if near_errors else np.zeros(0)
+    return {"error": median(np.concatenate(errors) if errors else []), "error_near_trees": median(near_all),
+            "near_share": len(near_all) / max(1, sum(map(len, errors))), "tree_hits": len(slot_clear),
+            "slot_clearance": median(slot_clear),
+            "slot_inside": float(np.mean(np.array(slot_clear) < 0)) if slot_clear else math.nan,
+            "error_before": median(before)}
+
+
 def on_common_successes(a: pd.DataFrame, b: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
     """Path cost, stability and steps of two controllers on the episodes both succeeded in (paired by split,
     evaluation seed and episode), so that neither side's mean is taken over easier episodes than the other's.

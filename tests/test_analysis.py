@@ -331,3 +331,25 @@ def test_trade_counts_kept_and_rescued_episodes_after_a_step():
     assert not stats.trade(early_change, base, after_step=300)["same_before"]  # it rescued an early failure
     with pytest.raises(ValueError, match="same episodes"):
         stats.trade(late.iloc[:3], base)
+
+
+def test_slots_near_trees_finds_the_slot_inside_the_tree_hit():
+    import pandas as pd
+
+    # one tree at the origin (radius 0.1, UAV radius 0.1: collision under 0.2 m from the axis). UAV 0 flies toward
+    # it 0.15 m behind its slot, which lies on the tree's axis at the hit (step 2); UAV 1 stays on its slot, far away.
+    rows = []
+    for step, x in enumerate([1.0, 0.6, 0.15]):
+        rows.append({"episode": 0, "step": step, "uav": 0, "x": x, "y": 0.0, "x_des": x - 0.15, "y_des": 0.0,
+                     "error": 0.15, "collided": step == 2})
+        rows.append({"episode": 0, "step": step, "uav": 1, "x": 5.0, "y": 5.0, "x_des": 5.0, "y_des": 5.0,
+                     "error": 0.0, "collided": False})
+    steps = pd.DataFrame(rows)
+    out = stats.slots_near_trees(steps, {0: np.zeros((1, 2))}, 0.1, 0.1, near=0.5)
+    assert out["tree_hits"] == 1 and out["slot_inside"] == 1.0
+    assert out["slot_clearance"] == pytest.approx(-0.2)  # the slot on the axis at the hit
+    assert out["error_before"] == 0.15 and out["error"] == pytest.approx(0.075)
+    # near a tree (clearance under 0.5 m): UAV 0 at steps 1 and 2 only
+    assert out["error_near_trees"] == 0.15 and out["near_share"] == pytest.approx(2 / 6)
+    steps.loc[steps["uav"] == 0, ["x_des"]] += 3.0  # the slot far from the tree: not inside
+    assert stats.slots_near_trees(steps, {0: np.zeros((1, 2))}, 0.1, 0.1)["slot_inside"] == 0.0
