@@ -55,6 +55,7 @@ declare -A ARM=(
   [ours_shared_imitation_beta_0_01]="experiment=ours_imitation chain.mode=simultaneous_shared reward.beta=0.01"
   [ours_shared_imitation_beta_0]="experiment=ours_imitation chain.mode=simultaneous_shared reward.beta=0"
   [ours_shared_imitation_gamma_0_995]="experiment=ours_imitation chain.mode=simultaneous_shared ppo.gamma=0.995"
+  [ours_shared_imitation_obstacle_0_02]="experiment=ours_imitation chain.mode=simultaneous_shared reward.obstacle_scale=0.02"
   [ours_residual]="experiment=ours_residual"
   [ours_shared_residual]="experiment=ours_residual chain.mode=simultaneous_shared"
   [ours_shared_gru_residual]="experiment=ours_residual chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64"
@@ -79,7 +80,7 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_imitation_no_heuristic ours_shared_gru_imitation ours_shared_dagger ours_shared_anchor
        ours_shared_gru_anchor ours_shared_dagger_floor ours_shared_anchor_early
        ours_shared_imitation_floor ours_shared_imitation_beta_0_01 ours_shared_imitation_beta_0
-       ours_shared_imitation_gamma_0_995"
+       ours_shared_imitation_gamma_0_995 ours_shared_imitation_obstacle_0_02"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
