@@ -280,22 +280,23 @@ def slots_near_trees(steps: pd.DataFrame, trees: dict[int, np.ndarray], tree_rad
     errors, near_errors, slot_clear, before = [], [], [], []
     for episode, g in steps.groupby("episode"):
         axes = np.asarray(trees.get(episode, np.zeros((0, 2))), float).reshape(-1, 2)
-        pos = g[["x", "y"]].to_numpy(float)
         error = g["error"].to_numpy(float)
         errors.append(error)
         if not len(axes):
             continue
-        clear = np.linalg.norm(pos[:, None] - axes[None], axis=-1) - tree_radius - uav_radius  # (rows, trees)
+        uavs, times = g["uav"].to_numpy(), g["step"].to_numpy()
+        clear = np.linalg.norm(g[["x", "y"]].to_numpy(float)[:, None] - axes[None], axis=-1) \
+            - tree_radius - uav_radius  # (rows, trees)
         near_errors.append(error[clear.min(-1) < near])
+        slots = g[["x_des", "y_des"]].to_numpy(float)
         for uav, step in hits.get(episode, []):
-            at = np.flatnonzero((g["uav"].to_numpy() == uav) & (g["step"].to_numpy() == step))[0]
+            at = np.flatnonzero((uavs == uav) & (times == step))[0]
             tree = int(clear[at].argmin())
             if clear[at, tree] > uav_radius:  # collided with a UAV or the ground, not near a tree
                 continue
-            slot = g[["x_des", "y_des"]].to_numpy(float)[at]
-            slot_clear.append(float(np.linalg.norm(slot - axes[tree]) - tree_radius - uav_radius))
-            mine = (g["uav"].to_numpy() == uav) & g["step"].between(step - 10, step).to_numpy()
-            before.append(float(np.median(error[mine])))
+            slot_clear.append(float(np.linalg.norm(slots[at] - axes[tree]) - tree_radius - uav_radius))
+            before.append(float(np.median(error[(uavs == uav) & (times >= step - 10) & (times <= step)])))
+
     def median(values) -> float:
         return float(np.median(values)) if len(values) else math.nan
 

@@ -326,24 +326,27 @@ def test_sampled_training_rollouts_only_when_enabled(tmp_path):
     assert not list((tmp_path / "off").rglob("rollouts.*"))
 
 
+def random_episode(rng, k: int, n: int, s: int, leader: np.ndarray | None = None):
+    """Episode k of N UAVs and S steps, its arrays random (a drawn leader unless ``leader`` is given)."""
+    from formation.rollouts import Episode
+
+    return Episode(episode=k, seed=0, split="eval", trees=rng.uniform(0, 6, (5, 2)), targets=rng.normal(size=(n, 3)),
+                   offsets=rng.normal(size=(n, 3)), leader_target=np.zeros(3), controllers=["apf"] * n,
+                   position=rng.normal(size=(s + 1, n, 3)), velocity=rng.normal(size=(s + 1, n, 3)),
+                   leader=rng.normal(size=(s + 1, 3)) if leader is None else leader,
+                   terms=rng.normal(size=(s + 1, n, 4)), cause=np.zeros((s + 1, n), np.int64), row={"steps": s},
+                   reached=np.zeros(n, bool))
+
+
 def test_values_that_do_not_fit_mid_episode_keep_every_step_in_order(tmp_path):
     """A NaN and a value too large for the fixed width in the middle of an episode: those steps are rendered
     apart, yet every step 0 .. S is there once, in order, with per-channel sequence numbers 0, 1, 2, ..."""
     from formation.config import EnvConfig
-    from formation.rollouts import Episode, McapWriter, World
+    from formation.rollouts import McapWriter, World
 
     rng = np.random.default_rng(1)
     n, s = 3, 40
-
-    def episode(k: int) -> Episode:
-        return Episode(episode=k, seed=0, split="eval", trees=rng.uniform(0, 6, (5, 2)),
-                       targets=rng.normal(size=(n, 3)), offsets=rng.normal(size=(n, 3)), leader_target=np.zeros(3),
-                       controllers=["apf"] * n,
-                       position=rng.normal(size=(s + 1, n, 3)), velocity=rng.normal(size=(s + 1, n, 3)),
-                       leader=rng.normal(size=(s + 1, 3)), terms=rng.normal(size=(s + 1, n, 4)),
-                       cause=np.zeros((s + 1, n), np.int64), row={"steps": s}, reached=np.zeros(n, bool))
-
-    eps = [episode(k) for k in range(3)]
+    eps = [random_episode(rng, k, n, s) for k in range(3)]
     eps[1].velocity[7, 2, 1] = np.nan
     eps[1].position[8, 0, 0] = 1234.5
     eps[2].terms[s, 1, 3] = -5000.0  # the last step
@@ -369,17 +372,13 @@ def test_rrd_leader_rows_end_where_it_stops(tmp_path):
     from rerun.chunk import RrdReader
 
     from formation.config import EnvConfig
-    from formation.rollouts import Episode, RrdWriter, World
+    from formation.rollouts import RrdWriter, World
 
     rng = np.random.default_rng(2)
     n, s = 3, 40
-    leaders = [np.cumsum(np.full((s + 1, 3), 0.04), axis=0), np.cumsum(np.full((s + 1, 3), 0.04), axis=0)]
+    leaders = [np.cumsum(np.full((s + 1, 3), 0.04), axis=0) for _ in range(2)]
     leaders[0][11:] = leaders[0][10]  # stops at step 10
-    eps = [Episode(episode=k, seed=0, split="eval", trees=rng.uniform(0, 6, (5, 2)), targets=rng.normal(size=(n, 3)),
-                   offsets=rng.normal(size=(n, 3)), leader_target=np.zeros(3), controllers=["apf"] * n,
-                   position=rng.normal(size=(s + 1, n, 3)), velocity=rng.normal(size=(s + 1, n, 3)),
-                   leader=leader, terms=rng.normal(size=(s + 1, n, 4)), cause=np.zeros((s + 1, n), np.int64),
-                   row={"steps": s}, reached=np.zeros(n, bool)) for k, leader in enumerate(leaders)]
+    eps = [random_episode(rng, k, n, s, leader) for k, leader in enumerate(leaders)]
     writer = RrdWriter(tmp_path / "x.rrd", World.from_env(EnvConfig()))
     writer.write(eps)
     writer.close()
