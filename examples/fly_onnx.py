@@ -34,6 +34,9 @@ def fly(run_dir: str | Path, episodes: int = 10, seed: int = 0) -> list[dict]:
     if config.get("ppo", {}).get("residual", "none") != "none":
         raise SystemExit(f"error: {run_dir} trained residual policies (ppo.residual={config['ppo']['residual']}): "
                          "their ONNX files are corrections to the APF's action, which this example does not fly")
+    if config.get("ppo", {}).get("observe_escape", False):
+        raise SystemExit(f"error: {run_dir} trained policies that observe the APF's escape state "
+                         "(ppo.observe_escape=true): their inputs are 33 + 3, which this example does not build")
     env_options = config["env"]  # the run's world
     zoo = parallel_env(env=env_options, split="eval")
     pilots = {agent: ort.InferenceSession(str(run_dir / "export" / f"uav{i}.onnx"))

@@ -56,6 +56,14 @@ class APF:
     def act(self, sim: ForestSim) -> torch.Tensor:
         return self._act(sim)
 
+    def escape_features(self) -> torch.Tensor:
+        """The escape state after the last :meth:`act`, (E, N, 3): the turn of the escape under way (+1 / -1, 0 when
+        none is), the fraction of its steps left, and the turn kept for the next one (0 after an escape that ended
+        closer to the target; the next escape then turns the way the target lies). ``ppo.observe_escape`` appends
+        them to the policies' observation (:class:`formation.controllers.Pilots`)."""
+        active = (self.escape_left > 0).to(self.escape_sign.dtype)
+        return torch.stack((active * self.escape_sign, self.escape_left / self.cfg.escape_steps, self.escape_sign), -1)
+
     def _velocity(self, sim: ForestSim) -> torch.Tensor:
         cfg, st = self.cfg, sim.state
         # the state's fields are views of env-last memory (sim.SimState): reductions over the last axis of a

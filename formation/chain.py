@@ -248,10 +248,13 @@ class ChainTrainer:
         """Policies learn a correction to the APF's action (``ppo.residual=apf``)."""
         self.observe_base = cfg.ppo.observe_base
         """Residual policies also observe the APF's action (``ppo.observe_base``)."""
+        self.observe_escape = cfg.ppo.observe_escape
+        """Policies also observe the escape state of an APF stepped along their flight (``ppo.observe_escape``)."""
         self.base_from_step = cfg.ppo.residual_from_step
         """Residual corrections count from this step of an episode on (``ppo.residual_from_step``)."""
         self.policy_extras = ({"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if self.residual else {})
                               | ({"observe_base": True} if self.observe_base else {})
+                              | ({"observe_escape": True} if self.observe_escape else {})
                               | ({"residual_from_step": self.base_from_step} if self.base_from_step else {}))
         """What every policy file of this run records besides its weights."""
 
@@ -292,13 +295,22 @@ class ChainTrainer:
         cfg = self.cfg
         n = cfg.env.num_uavs
         apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device, compile=cfg.sim.compile)
-        pilots = Pilots(n, apf, base=apf if self.residual else None, observe_base=self.observe_base,
-                        base_from_step=self.base_from_step)
+        base = apf if self.residual else None
+        pilots = Pilots(n, apf, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step,
+                        monitor=self._monitor(base, sim_envs))
         frozen = {u: p for u, p in self.policies().items() if u not in learners}
         if frozen and cfg.chain.mode == "chain":
             pilots.assign(sorted(frozen), FrozenPolicies(frozen, self.device, observe=pilots.observations))
         pilots.assign(learners, None)
         return pilots
+
+    def _monitor(self, base: APF | None, sim_envs: int) -> APF | None:
+        """The APF whose escape state the policies observe (``ppo.observe_escape``): the residual policies' base, else
+        one of its own that flies nothing (the APF flying teammates acts once per step already)."""
+        if not self.observe_escape:
+            return None
+        cfg = self.cfg
+        return base or APF(cfg.apf, cfg.env, sim_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
 
     def _run_stage(self, stage: Stage) -> None:
         cfg = self.cfg
@@ -493,7 +505,8 @@ class ChainTrainer:
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
         base = (APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device, compile=cfg.sim.compile) if self.residual
                 else None)
-        pilots = Pilots(n, None, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step)
+        pilots = Pilots(n, None, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step,
+                        monitor=self._monitor(base, cfg.ppo.num_envs))
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
                              seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
                              episode_pool=self._hard_pool())
@@ -763,9 +776,9 @@ def zero_last_layer(actor: torch.nn.Module) -> None:
 
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:
     """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF. Residual policies (their
-    files record ``base: apf``) fly on top of the APF, those that record ``observe_base`` also see its action, and
-    those that record ``residual_from_step`` add their correction from that step on; a run's policies must agree on
-    all three."""
+    files record ``base: apf``) fly on top of the APF, those that record ``observe_base`` also see its action, those
+    that record ``observe_escape`` see the escape state of an APF stepped along their flight, and those that record
+    ``residual_from_step`` add their correction from that step on; a run's policies must agree on all four."""
     def agreed(key: str, mix: str):
         values = {p.get(key) for p in policies.values()}
         if len(values) > 1:
@@ -774,12 +787,16 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[Fore
 
     residual = agreed("base", "the policies mix residual (base apf) and plain ones") == "apf"
     observe = bool(agreed("observe_base", "some policies observe their base's action and some do not"))
+    escape = bool(agreed("observe_escape", "some policies observe the APF's escape state and some do not"))
     from_step = int(agreed("residual_from_step", "the policies start their corrections at different steps") or 0)
 
     def build(sim: ForestSim) -> Pilots:
         apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device, compile=sim.compile)
-        pilots = Pilots(sim.num_uavs, apf, base=apf if residual else None, observe_base=observe,
-                        base_from_step=from_step)
+        base = apf if residual else None
+        monitor = (base or APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device, compile=sim.compile)
+                   if escape else None)
+        pilots = Pilots(sim.num_uavs, apf, base=base, observe_base=observe, base_from_step=from_step,
+                        monitor=monitor)
         if policies:
             pilots.assign(sorted(policies), FrozenPolicies(policies, sim.device, observe=pilots.observations))
         return pilots

@@ -261,6 +261,11 @@ class PPOConfig:
     observe_base: bool = False
     """A residual policy also observes its base's action: 33 + 3 inputs (ours; needs ``residual=apf``). The APF's
     escape mode is memory the 33-dim observation does not hold; its action carries it."""
+    observe_escape: bool = False
+    """The policies also observe the escape state of an APF stepped along their own flight: 3 more inputs
+    (:meth:`formation.apf.APF.escape_features`: the escape's turn, the fraction of its steps left, the turn kept
+    for the next one; ours, needs ``apf.escape``). That APF flies nothing (unless it is a residual policy's base):
+    it is memory the 33-dim observation lacks, computed from the UAV's own track, as on board."""
     residual_from_step: int = 0
     """A residual policy's correction is applied from this step of an episode on, in training and evaluation; before
     it the UAV flies the APF alone (ours; 0 = from the start; needs ``residual=apf``). The APF's trajectory up to
@@ -579,6 +584,9 @@ def validate(cfg: Config) -> None:
     validate_sim(cfg.sim)
     if isinstance(getattr(cfg, "ppo", None), PPOConfig):
         validate_ppo(cfg.ppo)
+        if cfg.ppo.observe_escape and not cfg.apf.escape:
+            raise ConfigError("ppo.observe_escape", "observes the APF's escape state, which apf.escape=false turns "
+                              "off: set apf.escape=true")
         if cfg.ppo.residual_from_step >= cfg.env.max_steps:
             raise ConfigError("ppo.residual_from_step", f"must be below env.max_steps ({cfg.env.max_steps}): from "
                               f"step {cfg.ppo.residual_from_step} on no episode is left to correct")

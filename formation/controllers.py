@@ -55,21 +55,30 @@ class Pilots:
 
     With ``base_from_step`` T > 0 (``ppo.residual_from_step``) the additions to the base count only from step T of
     each episode on; before it every UAV flies the base alone.
+
+    With a ``monitor`` (an APF, ``ppo.observe_escape``) the policies also see its escape state
+    (:meth:`formation.apf.APF.escape_features`, 3 more dims, after the base's action): the monitor is stepped along
+    the flight, once per simulator state as the base is, and flies nothing unless it is the base itself.
     """
 
     def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None,
-                 observe_base: bool = False, base_from_step: int = 0):
+                 observe_base: bool = False, base_from_step: int = 0, monitor=None):
         if observe_base and base is None:
             raise ValueError("observe_base needs a base controller")
         if base_from_step and base is None:
             raise ValueError("base_from_step needs a base controller")
+        if monitor is not None and not hasattr(monitor, "escape_features"):
+            raise ValueError("a monitor must report its escape state (an APF)")
         self.base_from_step = base_from_step
         self.num_uavs = num_uavs
         self.assignment: list[Controller | None] = [default] * num_uavs
         self.base = base
         self.observe_base = observe_base
-        self._kept: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-        """With ``observe_base``: (the sim.obs it belongs to, the base's action, the observation with it)."""
+        self.monitor = monitor
+        self._keep = observe_base or monitor is not None
+        """The observation is built once per simulator state (the base and the monitor act once per state)."""
+        self._kept: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor] | None = None
+        """(the sim.obs it belongs to, the base's action or None, the observation built from them)."""
 
     def assign(self, uavs: list[int] | int, controller: Controller | None) -> Pilots:
         for uav in [uavs] if isinstance(uavs, int) else uavs:
@@ -117,25 +126,32 @@ class Pilots:
         return actions + self.base_actions(sim)
 
     def base_actions(self, sim: ForestSim) -> torch.Tensor:
-        """The base controller's actions (E, N, 3); with ``observe_base`` kept for the current state."""
-        return self._observed(sim)[1] if self.observe_base else self.base.act(sim)
+        """The base controller's actions (E, N, 3); kept for the current state where the observation holds it or
+        the base is the monitor."""
+        return self._observed(sim)[1] if self._keep else self.base.act(sim)
 
     def observations(self, sim: ForestSim) -> torch.Tensor:
         """What the policies observe, (E, N, D): ``sim.obs`` (D = 33), then the base's action with
-        ``observe_base`` (D = 36)."""
-        return self._observed(sim)[2] if self.observe_base else sim.obs
+        ``observe_base`` (+3), then the monitor's escape state with a ``monitor`` (+3)."""
+        return self._observed(sim)[2] if self._keep else sim.obs
 
-    def _observed(self, sim: ForestSim) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _observed(self, sim: ForestSim) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         if self._kept is None or self._kept[0] is not sim.obs:
-            action = self.base.act(sim)
-            self._kept = (sim.obs, action, torch.cat([sim.obs, action], dim=-1))
+            action = self.base.act(sim) if self.base is not None else None
+            parts = [sim.obs] + ([action] if self.observe_base else [])
+            if self.monitor is not None:
+                if self.monitor is not self.base:
+                    self.monitor.act(sim)  # advances its escape state along the flight; its action is not used
+                parts.append(self.monitor.escape_features())
+            self._kept = (sim.obs, action, torch.cat(parts, dim=-1))
         return self._kept
 
     def reset(self, env_ids: torch.Tensor) -> None:
         self._kept = None  # the base's memory of these envs is about to change
         if len(env_ids):
             controllers = self.controllers()
-            if self.base is not None and all(self.base is not c for c in controllers):
-                controllers.append(self.base)
+            for extra in (self.base, self.monitor):
+                if extra is not None and all(extra is not c for c in controllers):
+                    controllers.append(extra)
             for controller in controllers:
                 controller.reset(env_ids)

@@ -5,8 +5,9 @@ gives PPO a better starting point: the APF flies every UAV of a batch of trainin
 actor's mean is fitted by least squares to the APF's velocity on the observations it saw (every UAV's
 samples: the observation is local, so one fit serves any slot). The APF only guides training, like the
 heuristic: the evaluated policy is the PPO-trained network alone, which never sees the APF's internal
-escape state. ``chain.critic_warmup`` then lets the critic learn the new actor's values for a few PPO
-iterations before the actor moves, so the first policy-gradient steps do not follow a random critic.
+escape state (unless ``ppo.observe_escape`` gives it that state, from an APF stepped along its own flight).
+``chain.critic_warmup`` then lets the critic learn the new actor's values for a few PPO iterations before the
+actor moves, so the first policy-gradient steps do not follow a random critic.
 
 A recurrent actor (rsl-rl ``RNNModel``, ``ppo.rnn_hidden_dim`` > 0) is fitted on the same demonstrations kept
 as sequences, one per UAV of each env, by truncated backpropagation through time: its GRU state starts at zero
@@ -31,7 +32,6 @@ from tensordict import TensorDict
 
 from formation.apf import APF
 from formation.config import TrainConfig
-from formation.controllers import Controller
 from formation.policies import FrozenPolicies, policy_from_actor
 from formation.sim import ForestSim
 
@@ -43,9 +43,10 @@ def apf_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int
     Returns:
         ``(obs, actions, starts)``, shapes (steps, num_envs * N, obs_dim), (steps, num_envs * N, 3) in m/s and
         (steps, num_envs * N), bool: True where a sequence's sample is the first step of an episode. Column
-        ``e * N + n`` is UAV n of env e, as in ``sim.obs.reshape(-1, obs_dim)``.
+        ``e * N + n`` is UAV n of env e, as in ``sim.obs.reshape(-1, obs_dim)``; obs_dim is 33, or 36 with
+        ``ppo.observe_escape`` (the APF's escape state after the task's observation).
     """
-    return _labelled_sequences(cfg, num_envs, steps, seed, pilot=None)
+    return _labelled_sequences(cfg, num_envs, steps, seed, policy=None)
 
 
 def policy_sequences(cfg: TrainConfig, actor: torch.nn.Module, num_envs: int, steps: int, seed: int
@@ -53,25 +54,31 @@ def policy_sequences(cfg: TrainConfig, actor: torch.nn.Module, num_envs: int, st
     """:func:`apf_sequences` with ``actor`` (its deterministic mean, frozen) flying every UAV: the states are the
     policy's own, each labelled with the action the APF, stepped along the same trajectory (its escape state
     included), would take there. One DAgger round's data."""
-    policy = policy_from_actor(actor, cfg.ppo.activation)
-    pilot = FrozenPolicies(dict.fromkeys(range(cfg.env.num_uavs), policy), cfg.sim.device)
-    return _labelled_sequences(cfg, num_envs, steps, seed, pilot)
+    return _labelled_sequences(cfg, num_envs, steps, seed, policy_from_actor(actor, cfg.ppo.activation))
 
 
-def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, pilot: Controller | None
+def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, policy: dict | None
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every UAV flown by ``pilot`` (the APF where None) and labelled by the APF, whose state follows the flight."""
+    """Every UAV flown by ``policy`` (the APF where None) and labelled by the APF, whose state follows the flight.
+    With ``ppo.observe_escape`` the observations end with that APF's escape state, as the policy sees it."""
     device = torch.device(cfg.sim.device)
     n = cfg.env.num_uavs
     sim = ForestSim(cfg.env, cfg.reward, num_envs, device=device, split="train", seed=seed, auto_reset=True)
     apf = APF(cfg.apf, cfg.env, num_envs, n, device)
+
+    def observe(sim: ForestSim) -> torch.Tensor:  # called after apf.act on the same state
+        return torch.cat([sim.obs, apf.escape_features()], dim=-1) if cfg.ppo.observe_escape else sim.obs
+
+    pilot = (None if policy is None else
+             FrozenPolicies(dict.fromkeys(range(n), policy), cfg.sim.device, observe=observe))
     obs, actions, starts = [], [], []
     first = torch.ones(num_envs, dtype=torch.bool, device=device)
     with torch.inference_mode():
         for _ in range(steps):
             label = apf.act(sim)  # every call advances the APF's escape state along the flown trajectory
+            seen = observe(sim)
             act = label if pilot is None else pilot.act(sim)
-            obs.append(sim.obs.reshape(-1, sim.obs_dim).clone())
+            obs.append(seen.reshape(-1, seen.shape[-1]).clone())
             actions.append(label.reshape(-1, 3).clone())
             starts.append(first.repeat_interleave(n))
             before = sim.state.episode.clone()

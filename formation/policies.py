@@ -75,7 +75,7 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
     where the file records the formation it was trained in (``num_uavs``), that it is ``num_uavs``.
 
     ``obs_dim`` is the task's observation size; a policy that observes its base (``observe_base``) takes the
-    base's 3-dim action after it."""
+    base's 3-dim action after it, and one that observes the APF's escape state (``observe_escape``) 3 more."""
     path = Path(path)
     if not path.is_file():
         raise PolicyError(f"policy file {path} does not exist")
@@ -89,9 +89,10 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
     got_obs, got_act = policy_obs_dim(policy), policy["weights"][-1].shape[0]
     if policy.get("observe_base") and policy.get("base") is None:
         raise PolicyError(f"policy file {path} observes a base controller but records none")
-    extra = 3 if policy.get("observe_base") else 0
-    if obs_dim is not None and got_obs != obs_dim + extra:
-        seen = f"{obs_dim} + 3 (its base's action)" if extra else f"{obs_dim}"
+    parts = ([" + 3 (its base's action)"] if policy.get("observe_base") else []) + (
+        [" + 3 (the APF's escape state)"] if policy.get("observe_escape") else [])
+    if obs_dim is not None and got_obs != obs_dim + 3 * len(parts):
+        seen = f"{obs_dim}" + "".join(parts)
         raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {seen}")
     if got_act != action_dim:
         raise PolicyError(f"policy file {path} outputs {got_act} actions, the task takes {action_dim}")

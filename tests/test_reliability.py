@@ -324,6 +324,8 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["ppo.rnn_hidden_dim=-4"], "ppo.rnn_hidden_dim=-4: must be zero (no memory) or positive"),
     (["ppo.residual=pid"], "ppo.residual=pid: unknown value 'pid'; choose one of none, apf"),
     (["ppo.observe_base=true"], "observes the base a residual policy flies on: it needs ppo.residual=apf"),
+    (["ppo.observe_escape=true", "apf=no_escape"], "ppo.observe_escape=true: observes the APF's escape state, which "
+                                                   "apf.escape=false turns off"),
     (["ppo.residual_from_step=100"], "ppo.residual_from_step=100: delays the correction a residual policy adds to its "
                                      "base: it needs ppo.residual=apf"),
     (["experiment=ours_residual", "ppo.residual_from_step=500"],

@@ -530,6 +530,102 @@ def test_observing_pilots_ask_the_base_once_per_state_and_show_its_action():
         Pilots(3, base, observe_base=True)
 
 
+class _CountingAPF(APF):
+    """An APF that counts its calls."""
+
+    calls = 0
+
+    def act(self, sim: ForestSim) -> torch.Tensor:
+        self.calls += 1
+        return super().act(sim)
+
+
+def test_an_escape_monitor_shows_the_escape_state_of_an_apf_stepped_once_per_state_along_the_flight():
+    from formation.controllers import Hover
+
+    env = EnvConfig(num_uavs=3)
+    sim, twin = ForestSim(env, RewardConfig(), 4, seed=3), ForestSim(env, RewardConfig(), 4, seed=3)
+    monitor, reference = APF(APFConfig(), env, 4, 3, sim.device), APF(APFConfig(), env, 4, 3, twin.device)
+    pilots = Pilots(3, Hover(), monitor=monitor)
+    seen = []
+    for _ in range(30):  # hovering makes no progress: the monitor's escapes start at step 20
+        obs = pilots.observations(sim)
+        pilots.observations(sim)  # observed twice: the monitor still advances once for this state
+        reference.act(twin)
+        assert obs.shape == (4, 3, 36)
+        torch.testing.assert_close(obs[..., :33], sim.obs)
+        torch.testing.assert_close(obs[..., 33:], reference.escape_features())
+        seen.append(obs[..., 33:])
+        actions = pilots.actions(sim)
+        torch.testing.assert_close(actions, torch.zeros(4, 3, 3))  # the monitor flies nothing
+        sim.step(actions)
+        twin.step(actions)
+    assert not seen[0].any() and seen[-1][..., 0].abs().eq(1).all()  # every UAV escaping, turning one way
+    assert ((seen[-1][..., 1] > 0) & (seen[-1][..., 1] < 1)).all()  # part of the escape's steps left
+    pilots.reset(torch.tensor([0]))
+    assert not monitor.escape_features()[0].any()  # a new episode: the monitor forgets
+    with pytest.raises(ValueError, match="must report its escape state"):
+        Pilots(3, Hover(), monitor=_Counting(0.1))
+
+
+def test_a_residual_base_that_is_also_the_monitor_acts_once_per_state():
+    env = EnvConfig(num_uavs=3)
+    sim = ForestSim(env, RewardConfig(), 4, seed=3)
+    base = _CountingAPF(APFConfig(), env, 4, 3, sim.device)
+    pilots = Pilots(3, base, base=base, monitor=base).assign(1, None)
+    obs = pilots.observations(sim)
+    actions = pilots.actions(sim, torch.zeros(4, 1, 3))
+    assert base.calls == 1 and obs.shape == (4, 3, 36)
+    torch.testing.assert_close(actions[:, 1], pilots.base_actions(sim)[:, 1])  # the learner's zero on the base
+
+
+def test_frozen_policies_that_observe_the_escape_state_fly_on_it_and_must_agree(tmp_path):
+    from formation.chain import make_frozen_pilots
+    from formation.policies import PolicyError
+
+    torch.manual_seed(0)
+    cfg = TrainConfig()
+    cfg.env.num_uavs = 3
+    sim = ForestSim(cfg.env, RewardConfig(), 5, seed=1)
+    policy = policy_from_actor(make_actor(36, True), "relu") | {"observe_escape": True}
+    pilots = make_frozen_pilots(cfg, {0: policy, 1: policy, 2: policy})(sim)
+    reference = APF(cfg.apf, cfg.env, 5, 3, sim.device)
+    for _ in range(3):
+        actions = pilots.actions(sim)
+        reference.act(sim)
+        seen = torch.cat([sim.obs, reference.escape_features()], dim=-1)
+        for u in range(3):
+            torch.testing.assert_close(actions[:, u], policy_forward(policy, seen[:, u]))
+        sim.step(actions)
+    plain = policy_from_actor(make_actor(33, True), "relu")
+    with pytest.raises(PolicyError, match="some policies observe the APF's escape state and some do not"):
+        make_frozen_pilots(cfg, {0: policy, 1: plain})
+    path = tmp_path / "p.pt"
+    save_policy(policy, path)
+    assert load_policy(path, 33)["observe_escape"]  # the task's 33, plus the escape state's 3
+    save_policy(plain | {"observe_escape": True}, path)
+    with pytest.raises(PolicyError, match=r"expects 33-dim observations, the task gives 33 \+ 3 \(the APF's escape"):
+        load_policy(path, 33)
+
+
+def test_imitation_data_that_observe_the_escape_state_end_with_it():
+    from formation.imitation import apf_sequences
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.ppo.observe_escape = 3, True
+    obs, actions, starts = apf_sequences(cfg, num_envs=4, steps=40, seed=5)
+    assert obs.shape == (40, 12, 36) and actions.shape == (40, 12, 3)
+    escape = obs[..., 33:]
+    assert not escape[0].any()  # no escape at an episode's first step
+    assert set(escape[..., 0].unique().tolist()) <= {-1.0, 0.0, 1.0} and set(escape[..., 2].unique().tolist()) <= {
+        -1.0, 0.0, 1.0}
+    assert ((escape[..., 1] >= 0) & (escape[..., 1] <= 1)).all()
+    assert ((escape[..., 0] != 0) == (escape[..., 1] > 0)).all()  # a turn exactly while steps are left
+    cfg.ppo.observe_escape = False
+    plain = apf_sequences(cfg, num_envs=4, steps=40, seed=5)[0]
+    torch.testing.assert_close(obs[..., :33], plain)  # the same flight: the monitor is the labelling APF
+
+
 def test_delayed_residual_pilots_fly_the_base_alone_before_the_step_in_each_env():
     from formation.controllers import Hover
 
@@ -667,13 +763,14 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
     cfg.env.num_uavs, cfg.env.max_steps = 2, 30
     cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 1, 256, 0
     cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
-    for residual, observe, std, from_step in (("apf", False, "axis", 0), ("apf", True, "axis", 0),
-                                              ("apf", False, "state", 0), ("apf", False, "axis", 5),
-                                              ("none", False, "axis", 0)):
+    for residual, observe, std, from_step, escape in (
+            ("apf", False, "axis", 0, False), ("apf", True, "axis", 0, False), ("apf", False, "state", 0, False),
+            ("apf", False, "axis", 5, False), ("none", False, "axis", 0, False), ("none", False, "axis", 0, True),
+            ("apf", True, "axis", 0, True)):
         cfg.ppo.residual, cfg.ppo.observe_base, cfg.ppo.std = residual, observe, std
-        cfg.ppo.residual_from_step = from_step
+        cfg.ppo.residual_from_step, cfg.ppo.observe_escape = from_step, escape
         bases.clear(), updates.clear(), gates.clear()
-        trainer = ChainTrainer(cfg, tmp_path / f"{residual}{observe}{std}{from_step}", progress=False)
+        trainer = ChainTrainer(cfg, tmp_path / f"{residual}{observe}{std}{from_step}{escape}", progress=False)
         trainer.run()
         policies = trainer.policies()
         assert set(policies) == {0, 1} and len(updates) >= 4
@@ -683,7 +780,8 @@ def test_a_residual_run_starts_each_policy_once_as_the_apf_flies_on_it_and_recor
             assert p.get("base") == (None if residual == "none" else "apf")
             assert bool(p.get("observe_base")) == observe
             assert p.get("residual_from_step", 0) == from_step
-            out = policy_forward(p, torch.randn(32, 36 if observe else 33))
+            assert bool(p.get("observe_escape")) == escape
+            out = policy_forward(p, torch.randn(32, 33 + 3 * observe + 3 * escape))
             if residual == "apf":
                 had = sum(1 for x in updates if x in (u, -1, -2))
                 torch.testing.assert_close(out, torch.full_like(out, float(had)), rtol=0, atol=0)

@@ -45,6 +45,9 @@ rnn_hidden_dim: 0
 residual: none
 # a residual policy also observes its base's action (33 + 3 inputs), bool (paper: off, the 33-dim observation)
 observe_base: false
+# the policies also observe the escape state of an APF stepped along their own flight (+3 inputs: the
+# escape's turn, the fraction of its steps left, the turn kept for the next), bool (ours: off)
+observe_escape: false
 # a residual policy's correction counts from this step of each episode on, before it the APF flies alone, steps
 # (paper: 0, no base)
 residual_from_step: 0
