@@ -2,6 +2,7 @@
 
     python benchmarks/imitation_rounds.py                        # MLP, 4 DAgger rounds, 200 episodes of eval seed 0
     python benchmarks/imitation_rounds.py --rounds 4 ppo.rnn_hidden_dim=64        # the same with a GRU of 64 units
+    python benchmarks/imitation_rounds.py --rounds 4 ppo.observe_escape=true      # the MLP seeing the APF's escape
 
 The shared actor is fitted as ``chain.imitation_steps`` fits it (``experiment=ours_imitation
 chain.mode=simultaneous_shared`` and any overrides given), then flies all nine UAVs, deterministic mean action, no
@@ -22,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from formation.apf import APF  # noqa: E402
-from formation.chain import StageRunner, make_frozen_pilots, train_cfg_dict  # noqa: E402
+from formation.chain import StageRunner, make_frozen_pilots, policy_extras, train_cfg_dict  # noqa: E402
 from formation.controllers import Pilots  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
 from formation.imitation import apf_sequences, imitate  # noqa: E402
@@ -35,7 +36,9 @@ from runners import common  # noqa: E402
 def _models(cfg) -> tuple[torch.nn.Module, torch.nn.Module]:
     """A fresh actor and critic, built by rsl-rl's runner from the PPO config as a stage builds them."""
     n = cfg.env.num_uavs
-    pilots = Pilots(n, APF(cfg.apf, cfg.env, 1, n, torch.device(cfg.sim.device))).assign(0, None)
+    device = torch.device(cfg.sim.device)
+    monitor = APF(cfg.apf, cfg.env, 1, n, device) if cfg.ppo.observe_escape else None  # 3 more inputs
+    pilots = Pilots(n, APF(cfg.apf, cfg.env, 1, n, device), monitor=monitor).assign(0, None)
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 1)
     runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, cfg.sim.device)
     return runner.alg.actor, runner.alg.critic
@@ -69,7 +72,7 @@ def main() -> None:
 
     def report(k: int, mse: float) -> None:
         fitted = time.perf_counter()
-        policy = policy_from_actor(actor, cfg.ppo.activation)
+        policy = policy_from_actor(actor, cfg.ppo.activation) | policy_extras(cfg)
         rows = run_episodes(cfg, make_frozen_pilots(cfg, dict.fromkeys(range(cfg.env.num_uavs), policy)))
         m = summarize(rows, cfg.eval.seed, cfg.env.dt)
         lo, hi = m["success_ci95"]

@@ -252,10 +252,7 @@ class ChainTrainer:
         """Policies also observe the escape state of an APF stepped along their flight (``ppo.observe_escape``)."""
         self.base_from_step = cfg.ppo.residual_from_step
         """Residual corrections count from this step of an episode on (``ppo.residual_from_step``)."""
-        self.policy_extras = ({"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if self.residual else {})
-                              | ({"observe_base": True} if self.observe_base else {})
-                              | ({"observe_escape": True} if self.observe_escape else {})
-                              | ({"residual_from_step": self.base_from_step} if self.base_from_step else {}))
+        self.policy_extras = policy_extras(cfg)
         """What every policy file of this run records besides its weights."""
 
     # ------------------------------------------------------------------ state
@@ -772,6 +769,16 @@ def zero_last_layer(actor: torch.nn.Module) -> None:
     with torch.no_grad():
         last.weight[:mean_rows].zero_()
         last.bias[:mean_rows].zero_()
+
+
+def policy_extras(cfg: TrainConfig) -> dict:
+    """What a policy file of a run with ``cfg`` records besides its weights: the formation's size and what the
+    policy flies on and observes (:func:`make_frozen_pilots` rebuilds its pilots from them)."""
+    ppo = cfg.ppo
+    return ({"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if ppo.residual == "apf" else {})
+            | ({"observe_base": True} if ppo.observe_base else {})
+            | ({"observe_escape": True} if ppo.observe_escape else {})
+            | ({"residual_from_step": ppo.residual_from_step} if ppo.residual_from_step else {}))
 
 
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:
