@@ -353,3 +353,21 @@ def test_slots_near_trees_finds_the_slot_inside_the_tree_hit():
     assert out["error_near_trees"] == 0.15 and out["near_share"] == pytest.approx(2 / 6)
     steps.loc[steps["uav"] == 0, ["x_des"]] += 3.0  # the slot far from the tree: not inside
     assert stats.slots_near_trees(steps, {0: np.zeros((1, 2))}, 0.1, 0.1)["slot_inside"] == 0.0
+
+
+def test_a_target_walled_in_by_trees_is_unreachable_and_a_gap_opens_it():
+    from analysis.feasibility import reachable
+
+    target = np.array([3.0, 0.0])
+    angles = np.arange(12) * 2 * np.pi / 12
+    ring = target + 0.6 * np.stack([np.cos(angles), np.sin(angles)], -1)  # neighbours 0.31 m apart: no way in
+    starts = np.array([[0.0, 0.0], [0.0, 1.0]])
+    targets = np.array([target, [3.0, 2.0]])
+    assert reachable(ring, starts, targets, radius=0.3).tolist() == [False, True]
+    # two trees out: a gap of 0.85 m between axes, 0.24 m wider than a UAV needs
+    assert reachable(ring[2:], starts, targets, radius=0.3).tolist() == [True, True]
+    # one tree out: 0.6 m between axes, under the 0.61 m a UAV needs with the 5 mm margin
+    assert reachable(ring[1:], starts, targets, radius=0.3).tolist() == [False, True]
+    assert reachable(ring[2:], starts, targets, radius=0.3, margin=0.1).tolist() == [True, True]  # needs 0.8 m
+    assert reachable(ring[2:], starts, targets, radius=0.3, margin=0.15).tolist() == [False, True]  # 0.9 m
+    assert reachable(np.empty((0, 2)), starts, targets, radius=0.3).all()
