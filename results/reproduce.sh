@@ -49,7 +49,7 @@ declare -A ARM=(
   [ours_shared_dagger]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4"
   [ours_shared_dagger_escape]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true"
   [ours_shared_dagger_escape_select]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true chain.select_every=50"
-  [ours_shared_dagger_escape_gentle]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true heuristic=off ppo.init_std=0.05"
+  [ours_shared_dagger_escape_no_formation]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true reward.beta=0 reward.velocity_bonus=0 reward.arrival_bonus=100"
   [ours_shared_dagger_floor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.min_std=0.05"
   [ours_shared_anchor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.anchor_lr=1e-3"
   [ours_shared_gru_anchor]="experiment=ours_imitation chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64 chain.anchor_lr=1e-3"
@@ -84,7 +84,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_gru_anchor ours_shared_dagger_floor ours_shared_anchor_early
        ours_shared_imitation_floor ours_shared_imitation_beta_0_01 ours_shared_imitation_beta_0
        ours_shared_imitation_gamma_0_995 ours_shared_imitation_obstacle_0_02
-       ours_shared_dagger_escape ours_shared_dagger_escape_select ours_shared_dagger_escape_gentle"
+       ours_shared_dagger_escape ours_shared_dagger_escape_select
+       ours_shared_dagger_escape_no_formation"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
