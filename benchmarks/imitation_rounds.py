@@ -23,7 +23,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from formation.apf import APF  # noqa: E402
-from formation.chain import StageRunner, make_frozen_pilots, policy_extras, train_cfg_dict  # noqa: E402
+from formation.chain import (  # noqa: E402
+    StageRunner,
+    escape_monitor,
+    make_frozen_pilots,
+    policy_extras,
+    train_cfg_dict,
+)
 from formation.controllers import Pilots  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
 from formation.imitation import apf_sequences, imitate  # noqa: E402
@@ -37,7 +43,7 @@ def _models(cfg) -> tuple[torch.nn.Module, torch.nn.Module]:
     """A fresh actor and critic, built by rsl-rl's runner from the PPO config as a stage builds them."""
     n = cfg.env.num_uavs
     device = torch.device(cfg.sim.device)
-    monitor = APF(cfg.apf, cfg.env, 1, n, device) if cfg.ppo.observe_escape else None  # 3 more inputs
+    monitor = escape_monitor(cfg, cfg.ppo.observe_escape, 1, device, "off")  # 3 more inputs with the option
     pilots = Pilots(n, APF(cfg.apf, cfg.env, 1, n, device), monitor=monitor).assign(0, None)
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 1)
     runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, cfg.sim.device)

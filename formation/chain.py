@@ -294,20 +294,12 @@ class ChainTrainer:
         apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device, compile=cfg.sim.compile)
         base = apf if self.residual else None
         pilots = Pilots(n, apf, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step,
-                        monitor=self._monitor(base, sim_envs))
+                        monitor=escape_monitor(cfg, self.observe_escape, sim_envs, self.device, cfg.sim.compile, base))
         frozen = {u: p for u, p in self.policies().items() if u not in learners}
         if frozen and cfg.chain.mode == "chain":
             pilots.assign(sorted(frozen), FrozenPolicies(frozen, self.device, observe=pilots.observations))
         pilots.assign(learners, None)
         return pilots
-
-    def _monitor(self, base: APF | None, sim_envs: int) -> APF | None:
-        """The APF whose escape state the policies observe (``ppo.observe_escape``): the residual policies' base, else
-        one of its own that flies nothing (the APF flying teammates acts once per step already)."""
-        if not self.observe_escape:
-            return None
-        cfg = self.cfg
-        return base or APF(cfg.apf, cfg.env, sim_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
 
     def _run_stage(self, stage: Stage) -> None:
         cfg = self.cfg
@@ -503,7 +495,8 @@ class ChainTrainer:
         base = (APF(cfg.apf, cfg.env, cfg.ppo.num_envs, n, self.device, compile=cfg.sim.compile) if self.residual
                 else None)
         pilots = Pilots(n, None, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step,
-                        monitor=self._monitor(base, cfg.ppo.num_envs))
+                        monitor=escape_monitor(cfg, self.observe_escape, cfg.ppo.num_envs, self.device,
+                                               cfg.sim.compile, base))
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
                              seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
                              episode_pool=self._hard_pool())
@@ -781,6 +774,16 @@ def policy_extras(cfg: TrainConfig) -> dict:
             | ({"residual_from_step": ppo.residual_from_step} if ppo.residual_from_step else {}))
 
 
+def escape_monitor(cfg: Config, observe: bool, num_envs: int, device: torch.device | str, compile: str,
+                   base: APF | None = None) -> APF | None:
+    """The APF whose escape state policies observe (``ppo.observe_escape``, or a policy file's ``observe_escape``),
+    for :class:`formation.controllers.Pilots`: a residual policy's base, else one of its own that flies nothing (the
+    APF flying teammates already acts once per step); None where ``observe`` is off."""
+    if not observe:
+        return None
+    return base or APF(cfg.apf, cfg.env, num_envs, cfg.env.num_uavs, device, compile=compile)
+
+
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:
     """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF. Residual policies (their
     files record ``base: apf``) fly on top of the APF, those that record ``observe_base`` also see its action, those
@@ -800,10 +803,8 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[Fore
     def build(sim: ForestSim) -> Pilots:
         apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device, compile=sim.compile)
         base = apf if residual else None
-        monitor = (base or APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device, compile=sim.compile)
-                   if escape else None)
         pilots = Pilots(sim.num_uavs, apf, base=base, observe_base=observe, base_from_step=from_step,
-                        monitor=monitor)
+                        monitor=escape_monitor(cfg, escape, sim.num_envs, sim.device, sim.compile, base))
         if policies:
             pilots.assign(sorted(policies), FrozenPolicies(policies, sim.device, observe=pilots.observations))
         return pilots
