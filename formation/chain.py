@@ -357,6 +357,8 @@ class ChainTrainer:
             warmup_until = self.cfg.chain.critic_warmup
             if done_before < warmup_until:
                 self._start_critic_warmup(runner)
+        if cfg.ppo.freeze_normalizer:
+            freeze_normalizer(runner.alg.actor)
         if teacher is not None:
             runner.anchor = Anchor(runner.alg.actor, venv, cfg.ppo.num_mini_batches, cfg.chain.anchor_epochs,
                                    lambda it: self.anchor_rate(stage, it), seed=cfg.seed * 100_003 + stage.index,
@@ -752,6 +754,13 @@ class _RewardBuffer:
         ended = dones.nonzero().squeeze(-1)
         self.rewbuffer.extend(self._sum[ended].tolist())
         self._sum[ended] = 0.0
+
+
+def freeze_normalizer(actor: torch.nn.Module) -> None:
+    """Stop the updates of an rsl-rl actor's observation normaliser at the samples it has seen
+    (``ppo.freeze_normalizer``); the limit is not part of a checkpoint, so every stage, resumed or not, sets it."""
+    normalizer = actor.obs_normalizer
+    normalizer.until = int(normalizer.count)
 
 
 def zero_last_layer(actor: torch.nn.Module) -> None:

@@ -252,6 +252,11 @@ class PPOConfig:
     about 1 / (1 - rho) steps (``formation.noise.CorrelatedGaussianDistribution``; needs ``std=axis``)."""
     obs_normalization: bool = False
     """Empirical observation normalisation (ours)."""
+    freeze_normalizer: bool = False
+    """The actor's observation normaliser keeps the statistics the imitation fit left it, through every stage of
+    PPO (ours; needs ``obs_normalization`` and ``chain.imitation_steps``). Otherwise rsl-rl goes on averaging every
+    rollout into them, and a fitted actor's inputs shift under it as PPO's noisy rollouts enter the averages. The
+    critic's normaliser goes on learning."""
     rnn_hidden_dim: int = 0
     """GRU memory between the observation and the MLP, hidden units (ours; 0 = none: the paper's feed-forward
     policy). rsl-rl's ``RNNModel`` for actor and critic, trained on whole rollout trajectories."""
@@ -595,6 +600,9 @@ def validate(cfg: Config) -> None:
         if cfg.chain.mode == "simultaneous_independent" and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "is not supported with chain.mode=simultaneous_independent "
                               "(chain and simultaneous_shared fit their fresh actors): set it to 0")
+        if cfg.ppo.freeze_normalizer and not (cfg.ppo.obs_normalization and cfg.chain.imitation_steps > 0):
+            raise ConfigError("ppo.freeze_normalizer", "keeps the observation statistics of the APF imitation fit: "
+                              "needs ppo.obs_normalization=true and chain.imitation_steps > 0")
         if cfg.chain.imitation_rounds > 0 and cfg.chain.imitation_steps == 0:
             raise ConfigError("chain.imitation_rounds", "continues the APF imitation fit: needs chain.imitation_steps "
                               "> 0")

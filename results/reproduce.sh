@@ -49,6 +49,10 @@ declare -A ARM=(
   [ours_shared_dagger]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4"
   [ours_shared_dagger_escape]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true"
   [ours_shared_dagger_escape_select]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true chain.select_every=50"
+  [ours_shared_dagger_escape_select_anchor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true chain.select_every=50 chain.anchor_lr=1e-3"
+  [ours_shared_dagger_escape_select_kl]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true chain.select_every=50 ppo.desired_kl=0.001"
+  [ours_shared_dagger_escape_frozen_norm]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true"
+  [ours_shared_dagger_escape_select_frozen_norm]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true chain.select_every=50"
   [ours_shared_dagger_escape_no_formation]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true reward.beta=0 reward.velocity_bonus=0 reward.arrival_bonus=100"
   [ours_shared_dagger_floor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.min_std=0.05"
   [ours_shared_anchor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.anchor_lr=1e-3"
@@ -71,6 +75,8 @@ declare -A ARM=(
   [ours_shared_residual_hard]="experiment=ours_residual chain.mode=simultaneous_shared chain.hard_fraction=0.5"
   [ours_shared_residual_late]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300"
   [ours_shared_residual_correlated]="experiment=ours_residual chain.mode=simultaneous_shared ppo.noise_correlation=0.95"
+  [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
+  [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
@@ -85,7 +91,9 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_imitation_floor ours_shared_imitation_beta_0_01 ours_shared_imitation_beta_0
        ours_shared_imitation_gamma_0_995 ours_shared_imitation_obstacle_0_02
        ours_shared_dagger_escape ours_shared_dagger_escape_select
-       ours_shared_dagger_escape_no_formation"
+       ours_shared_dagger_escape_no_formation ours_shared_dagger_escape_select_anchor
+       ours_shared_dagger_escape_select_kl ours_shared_residual_select ours_shared_residual_escape_select
+       ours_shared_dagger_escape_frozen_norm ours_shared_dagger_escape_select_frozen_norm"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"

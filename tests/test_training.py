@@ -298,6 +298,32 @@ def test_the_shared_policy_starts_from_the_apf_imitation_in_its_first_stage_only
     assert not (tmp_path / "run" / "stages" / trainer.stages[1].name / "imitation.json").exists()
 
 
+@pytest.mark.parametrize("freeze", [False, True])
+def test_a_frozen_normalizer_keeps_the_imitation_fits_statistics_through_every_stage(tmp_path, freeze):
+    """``ppo.freeze_normalizer``: the actor's normaliser has seen the demonstrations only, at the end of the first
+    stage and of the last (a resumed or later stage sets the limit again); without it, PPO's rollouts enter it."""
+    from formation.chain import ChainTrainer
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = \
+        "simultaneous_shared", 0, 256, 0
+    cfg.chain.imitation_steps, cfg.chain.imitation_epochs, cfg.chain.critic_warmup = 160, 2, 1
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    cfg.ppo.obs_normalization, cfg.ppo.freeze_normalizer = True, freeze
+    trainer = ChainTrainer(cfg, tmp_path / "run", progress=False)
+    trainer.run()
+    stages = tmp_path / "run" / "stages"
+    samples = json.loads((stages / trainer.stages[0].name / "imitation.json").read_text())["samples"]
+    counts = [int(torch.load(stages / s.name / "final.pt", weights_only=False)["actor_state_dict"]
+                  ["obs_normalizer.count"]) for s in (trainer.stages[0], trainer.stages[-1])]
+    assert len(trainer.stages) > 1
+    if freeze:
+        assert counts == [samples, samples]
+    else:
+        assert samples < counts[0] < counts[1]
+
+
 def test_warm_start_begins_a_uav_from_the_policy_trained_before_it(tmp_path):
     from formation.chain import ChainTrainer
 

@@ -39,6 +39,9 @@ min_std: 0.0
 noise_correlation: 0.0
 # empirical observation normalisation, bool (ours: on)
 obs_normalization: true
+# the actor's observation normaliser keeps the imitation fit's statistics through PPO, bool (needs
+# obs_normalization and chain.imitation_steps; ours: off)
+freeze_normalizer: false
 # GRU memory before the MLP, hidden units (ours: 0 = none, the paper's feed-forward policy)
 rnn_hidden_dim: 0
 # base the policy's action is added to: none | apf (ours: none, the paper's; apf learns a correction to the APF)
