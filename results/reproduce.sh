@@ -58,6 +58,7 @@ declare -A ARM=(
   [ours_shared_anchor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.anchor_lr=1e-3"
   [ours_shared_gru_anchor]="experiment=ours_imitation chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64 chain.anchor_lr=1e-3"
   [ours_shared_anchor_early]="experiment=ours_imitation chain.mode=simultaneous_shared chain.anchor_lr=1e-3 chain.anchor_until=0.25"
+  [ours_shared_imitation_frozen_norm]="experiment=ours_imitation chain.mode=simultaneous_shared ppo.freeze_normalizer=true"
   [ours_shared_imitation_floor]="experiment=ours_imitation chain.mode=simultaneous_shared ppo.min_std=0.05"
   [ours_shared_imitation_beta_0_01]="experiment=ours_imitation chain.mode=simultaneous_shared reward.beta=0.01"
   [ours_shared_imitation_beta_0]="experiment=ours_imitation chain.mode=simultaneous_shared reward.beta=0"
@@ -93,7 +94,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape ours_shared_dagger_escape_select
        ours_shared_dagger_escape_no_formation ours_shared_dagger_escape_select_anchor
        ours_shared_dagger_escape_select_kl ours_shared_residual_select ours_shared_residual_escape_select
-       ours_shared_dagger_escape_frozen_norm ours_shared_dagger_escape_select_frozen_norm"
+       ours_shared_dagger_escape_frozen_norm ours_shared_dagger_escape_select_frozen_norm
+       ours_shared_imitation_frozen_norm"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
