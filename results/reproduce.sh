@@ -53,6 +53,8 @@ declare -A ARM=(
   [ours_shared_dagger_escape_select_kl]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true chain.select_every=50 ppo.desired_kl=0.001"
   [ours_shared_dagger_escape_frozen_norm]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true"
   [ours_shared_dagger_escape_select_frozen_norm]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true chain.select_every=50"
+  [ours_shared_dagger_escape_frozen_norm_bonus300]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true reward.arrival_bonus=300"
+  [ours_shared_dagger_escape_select_bonus300]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true chain.select_every=50 reward.arrival_bonus=300"
   [ours_shared_dagger_escape_no_formation]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true reward.beta=0 reward.velocity_bonus=0 reward.arrival_bonus=100"
   [ours_shared_dagger_floor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.min_std=0.05"
   [ours_shared_anchor]="experiment=ours_imitation chain.mode=simultaneous_shared chain.anchor_lr=1e-3"
@@ -95,7 +97,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_no_formation ours_shared_dagger_escape_select_anchor
        ours_shared_dagger_escape_select_kl ours_shared_residual_select ours_shared_residual_escape_select
        ours_shared_dagger_escape_frozen_norm ours_shared_dagger_escape_select_frozen_norm
-       ours_shared_imitation_frozen_norm"
+       ours_shared_imitation_frozen_norm ours_shared_dagger_escape_frozen_norm_bonus300
+       ours_shared_dagger_escape_select_bonus300"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
