@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from rsl_rl.modules.normalization import EmpiricalNormalization
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -31,7 +32,7 @@ from formation.chain import make_frozen_pilots, policy_extras  # noqa: E402
 from formation.config import TrainConfig  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
 from formation.metrics import summarize  # noqa: E402
-from formation.policies import POLICY_FORMAT  # noqa: E402
+from formation.policies import policy_from_state  # noqa: E402
 from runners import common  # noqa: E402
 
 NORMALIZER = ("obs_normalizer._mean", "obs_normalizer._std", "obs_normalizer.count")
@@ -52,13 +53,11 @@ def load_actor(path: Path) -> dict[str, torch.Tensor]:
 
 
 def policy(cfg: TrainConfig, net: dict, norm: dict) -> dict:
-    """A policy file's dict (:func:`formation.policies.policy_from_actor`'s layout) from ``net``'s layers and
-    ``norm``'s statistics."""
-    layers = sorted(int(k.split(".")[1]) for k in net if k.startswith("mlp.") and k.endswith(".weight"))
-    return {"format": POLICY_FORMAT, "activation": cfg.ppo.activation,
-            "weights": [net[f"mlp.{i}.weight"] for i in layers], "biases": [net[f"mlp.{i}.bias"] for i in layers],
-            "obs_mean": norm["obs_normalizer._mean"].reshape(-1), "obs_std": norm["obs_normalizer._std"].reshape(-1),
-            "obs_eps": 1e-2} | policy_extras(cfg)
+    """A policy file's dict from ``net``'s layers and ``norm``'s statistics (rsl-rl's normaliser eps, which no
+    checkpoint holds)."""
+    mixed = {k: v for k, v in net.items() if not k.startswith("obs_normalizer.")} | {k: norm[k] for k in NORMALIZER}
+    mean_rows = 3 if cfg.ppo.std == "state" else None  # the mean's rows of the output layer
+    return policy_from_state(mixed, cfg.ppo.activation, EmpiricalNormalization(1).eps, mean_rows) | policy_extras(cfg)
 
 
 def main() -> None:
@@ -86,9 +85,8 @@ def main() -> None:
     print(f"normaliser samples: start {int(start['obs_normalizer.count']):,}, end {int(end['obs_normalizer.count']):,}")
     print(f"end's mean moved by up to {shift.max():.3f} of start's std (mean over inputs {shift.mean():.3f}); "
           f"std ratio end / start {ratio.min():.3f} to {ratio.max():.3f} (largest at input {int(ratio.argmax())})")
-    layers = sorted(int(k.split(".")[1]) for k in start if k.startswith("mlp.") and k.endswith(".weight"))
-    moved = [float((end[f"mlp.{i}.weight"] - start[f"mlp.{i}.weight"]).norm() / start[f"mlp.{i}.weight"].norm())
-             for i in layers]
+    moved = [float((e - s).norm() / s.norm())
+             for s, e in zip(policy(cfg, start, start)["weights"], policy(cfg, end, end)["weights"], strict=True)]
     print("weights moved (|end - start| / |start| per layer): " + ", ".join(f"{m:.3f}" for m in moved))
 
     cfg.eval.episodes = cfg.eval.batch_size = args.episodes

@@ -33,22 +33,32 @@ class PolicyError(RuntimeError):
 def policy_from_actor(actor: torch.nn.Module, activation: str) -> dict:
     """Plain-tensor description of an rsl-rl MLPModel actor (Linear layers in order, normaliser, activation)."""
     state = {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()}
+    distribution = getattr(actor, "distribution", None)
+    mean_rows = (distribution.output_dim if isinstance(distribution, HeteroscedasticGaussianDistribution)
+                 else None)  # the mean's rows, then a log std per state
+    normalizer = getattr(actor, "obs_normalizer", None)
+    return policy_from_state(state, activation, float(getattr(normalizer, "eps", 0.0)), mean_rows)
+
+
+def policy_from_state(state: dict[str, torch.Tensor], activation: str, obs_eps: float,
+                      mean_rows: int | None = None) -> dict:
+    """:func:`policy_from_actor` from an actor's state dict: ``obs_eps`` is its normaliser's eps (not part of the
+    state), ``mean_rows`` the output rows that are the mean where the last layer also outputs a std per state."""
     layer_ids = sorted({int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k))})
     weights = [state[f"mlp.{i}.weight"] for i in layer_ids]
     biases = [state[f"mlp.{i}.bias"] for i in layer_ids]
-    distribution = getattr(actor, "distribution", None)
-    if isinstance(distribution, HeteroscedasticGaussianDistribution):  # the mean's rows, then a log std per state
-        weights[-1], biases[-1] = weights[-1][: distribution.output_dim], biases[-1][: distribution.output_dim]
+    if mean_rows is not None:
+        weights[-1], biases[-1] = weights[-1][:mean_rows], biases[-1][:mean_rows]
     gru = None
     if "rnn.rnn.weight_ih_l0" in state:
-        if "rnn.rnn.weight_ih_l1" in state or not isinstance(actor.rnn.rnn, torch.nn.GRU):
+        hh = state["rnn.rnn.weight_hh_l0"]  # a GRU's three gates (an LSTM has four)
+        if "rnn.rnn.weight_ih_l1" in state or hh.shape[0] != 3 * hh.shape[1]:
             raise PolicyError("only a one-layer GRU memory can be frozen into a policy file")
         gru = {k: state[f"rnn.rnn.{k}_l0"] for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")}
     obs_dim = (gru["weight_ih"] if gru else weights[0]).shape[1]
-    normalizer = getattr(actor, "obs_normalizer", None)
     if "obs_normalizer._mean" in state:
         mean, std = state["obs_normalizer._mean"].reshape(obs_dim), state["obs_normalizer._std"].reshape(obs_dim)
-        eps = float(normalizer.eps)
+        eps = obs_eps
     else:
         mean, std, eps = torch.zeros(obs_dim), torch.ones(obs_dim), 0.0
     policy = {"format": POLICY_FORMAT, "activation": activation, "weights": weights, "biases": biases,
