@@ -96,7 +96,8 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
                   "rnn_num_layers": 1}
     return {
         "algorithm": {"class_name": "PPO", "learning_rate": ppo.learning_rate, "gamma": ppo.gamma, "lam": ppo.lam,
-                      "clip_param": ppo.clip_param, "num_learning_epochs": ppo.num_learning_epochs,
+                      "clip_param": ppo.clip_param,
+                      "use_clipped_value_loss": ppo.clip_value_loss, "num_learning_epochs": ppo.num_learning_epochs,
                       "num_mini_batches": ppo.num_mini_batches, "entropy_coef": ppo.entropy_coef,
                       "value_loss_coef": ppo.value_loss_coef, "max_grad_norm": ppo.max_grad_norm,
                       "schedule": ppo.schedule, "desired_kl": ppo.desired_kl,
@@ -106,6 +107,7 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
         "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
         "num_steps_per_env": ppo.num_steps_per_env,
         "save_interval": ppo.save_interval,
+        "reward_scale": ppo.reward_scale,
         "logger": "tensorboard",
         "check_for_nan": True,
     }
@@ -160,13 +162,19 @@ def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num
 
 
 class StageRunner(OnPolicyRunner):
-    """rsl-rl's OnPolicyRunner with atomic, code-free checkpoints, a per-iteration hook, and its PPO update's
-    mini-batches gathered once per update instead of once per epoch (same batches: ``gather_once_mini_batches``)."""
+    """rsl-rl's OnPolicyRunner with atomic, code-free checkpoints, a per-iteration hook, its PPO update's
+    mini-batches gathered once per update instead of once per epoch (same batches: ``gather_once_mini_batches``),
+    and the rewards PPO stores scaled by ``train_cfg["reward_scale"]`` (its logger sees them unscaled)."""
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str,
                  on_iteration: Callable[[int, dict], None] | None = None):
+        reward_scale = train_cfg.pop("reward_scale", 1.0)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
             super().__init__(env, train_cfg, log_dir, device)
+        if reward_scale != 1.0:
+            store = self.alg.process_env_step
+            self.alg.process_env_step = lambda obs, rewards, dones, extras: store(obs, rewards * reward_scale, dones,
+                                                                                   extras)
         self.alg.storage.mini_batch_generator = MethodType(gather_once_mini_batches, self.alg.storage)
         self.on_iteration = on_iteration
         self.anchor: Anchor | None = None

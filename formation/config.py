@@ -219,6 +219,9 @@ class PPOConfig:
     """GAE lambda (ours)."""
     clip_param: float = 0.2
     """PPO clip epsilon (paper)."""
+    clip_value_loss: bool = True
+    """rsl-rl's clipped value loss (its default; the paper does not say): each update moves the critic's value of
+    a sample at most ``clip_param`` from its value at collection time. False (ours) fits the returns unclipped."""
     num_learning_epochs: int = 5
     """Epochs per update (ours)."""
     num_mini_batches: int = 4
@@ -227,6 +230,10 @@ class PPOConfig:
     """Entropy bonus (ours)."""
     value_loss_coef: float = 1.0
     """Value loss weight (ours)."""
+    reward_scale: float = 1.0
+    """Factor on the learner's reward before PPO stores it (ours; 1 = the paper's reward as it is). PPO's advantages
+    are normalised per batch, so the actor's update hardly changes; the critic then fits returns of a size its Adam
+    steps can reach. Logs and ``train.jsonl`` keep the unscaled reward."""
     max_grad_norm: float = 1.0
     """Gradient clip (ours)."""
     schedule: str = "fixed"
@@ -504,7 +511,7 @@ def validate_sim(sim: SimConfig, prefix: str = "sim") -> None:
 
 
 def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
-    for key in ("learning_rate", "init_std", "clip_param", "desired_kl"):
+    for key in ("learning_rate", "init_std", "clip_param", "desired_kl", "reward_scale"):
         _positive(f"{prefix}.{key}", getattr(ppo, key))
     for key in ("gamma", "lam"):
         value = getattr(ppo, key)

@@ -1127,3 +1127,48 @@ def test_a_stage_pushed_to_shrink_its_std_stops_at_min_std():
         final[floor] = runner.alg.actor.output_std.detach()
     assert float(final[0.0].max()) < 0.2  # it does shrink without the floor
     torch.testing.assert_close(final[0.25], torch.full_like(final[0.25], 0.25))
+
+
+def _one_update(ppo: PPOConfig, return_offset: float = 0.0) -> tuple[torch.Tensor, float]:
+    """One rollout of 6 steps (no episode ends) and one PPO update of a fresh runner, seeded; the stored rewards and
+    how far the update moved the critic's values, mean over the batch (returns raised by ``return_offset``)."""
+    torch.manual_seed(0)
+    env = EnvConfig(num_uavs=3, max_steps=20)
+    pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
+    runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+    with torch.inference_mode():
+        obs = venv.get_observations()
+        for _ in range(ppo.num_steps_per_env):
+            obs, rewards, dones, extras = venv.step(runner.alg.act(obs))
+            runner.alg.process_env_step(obs, rewards, dones, extras)
+        runner.alg.compute_returns(obs)
+    storage = runner.alg.storage
+    stored = storage.rewards.clone()
+    storage.returns = storage.values + return_offset
+    flat = storage.observations.flatten(0, 1)
+    with torch.no_grad():
+        before = runner.alg.critic(flat)
+    runner.alg.update()
+    with torch.no_grad():
+        moved = float((runner.alg.critic(flat) - before).mean())
+    return stored, moved
+
+
+def test_the_reward_scale_multiplies_what_ppo_stores():
+    ppo = PPOConfig(num_envs=16, num_steps_per_env=6)
+    plain, _ = _one_update(ppo)
+    ppo.reward_scale = 0.05
+    scaled, _ = _one_update(ppo)
+    assert plain.abs().max() > 0
+    torch.testing.assert_close(scaled, 0.05 * plain)
+
+
+def test_the_clipped_value_loss_holds_the_critic_back_and_the_option_lifts_it():
+    ppo = PPOConfig(num_envs=16, num_steps_per_env=6, schedule="fixed", learning_rate=1e-3)
+    _, clipped = _one_update(ppo, return_offset=50.0)
+    ppo.clip_value_loss = False
+    _, free = _one_update(ppo, return_offset=50.0)
+    # 20 Adam steps toward returns 50 above the values: rsl-rl's clip stops each sample's gradient once it is
+    # clip_param (0.2) from its collected value (momentum carries it a little further); without it, twice as far
+    assert 0 < clipped < 1.0 and free > 1.5 * clipped

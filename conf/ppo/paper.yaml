@@ -11,6 +11,8 @@ gamma: 0.99
 lam: 0.95
 # PPO clip epsilon (paper: 0.2)
 clip_param: 0.2
+# clip each update's change of the critic's values to clip_param, as rsl-rl does by default (paper: not said; rsl-rl's true)
+clip_value_loss: true
 # epochs per update, count (ours)
 num_learning_epochs: 5
 # mini-batches per epoch, count (ours)
@@ -19,6 +21,8 @@ num_mini_batches: 4
 entropy_coef: 0.0
 # value loss weight (ours)
 value_loss_coef: 1.0
+# factor on the learner's reward before PPO stores it; logs keep the unscaled reward (ours; 1 = the reward as it is)
+reward_scale: 1.0
 # gradient-norm clip (ours)
 max_grad_norm: 1.0
 # learning-rate schedule: fixed (paper: one learning rate) | adaptive (rsl-rl's KL schedule)
