@@ -262,6 +262,8 @@ class ChainTrainer:
         """Residual corrections count from this step of an episode on (``ppo.residual_from_step``)."""
         self.policy_extras = policy_extras(cfg)
         """What every policy file of this run records besides its weights."""
+        self._in_flight: tuple[ForestSim, Pilots] | None = None
+        """``chain.continue_episodes``: the last stage's simulator and pilots, their episodes in flight."""
 
     # ------------------------------------------------------------------ state
     def state(self) -> dict:
@@ -315,12 +317,12 @@ class ChainTrainer:
         stage_dir.mkdir(parents=True, exist_ok=True)
         learners = list(range(cfg.env.num_uavs)) if stage.uav < 0 else [stage.uav]
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
-        pilots = self._pilots(cfg.ppo.num_envs, learners)
+        sim, pilots = self._in_flight or (None, self._pilots(cfg.ppo.num_envs, learners))
         teacher = (APF(cfg.apf, cfg.env, cfg.ppo.num_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
                    if self.anchor_rate(stage, 0) > 0 else None)  # none where the anchor has ended
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
-                             seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
-                             episode_pool=self._hard_pool(), teacher=teacher)
+                             seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile, sim=sim,
+                             episode_pool=None if sim is not None else self._hard_pool(), teacher=teacher)
         bar = tqdm(total=self.iterations, desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]", unit="it",
                    disable=not self.progress, leave=True)
         started = time.time()
@@ -401,6 +403,8 @@ class ChainTrainer:
             self._export(runner, learners)
         self._stage_eval(stage, stage_dir)
         write_json(stage_dir / "timing.json", {"seconds": time.time() - started, **venv.timing})
+        if cfg.chain.continue_episodes:
+            self._in_flight = (venv.sim, pilots)
 
     def anchor_rate(self, stage: Stage, iteration: int) -> float:
         """``chain.anchor_lr`` at a stage's iteration (0-based): falling linearly with the run's iterations done, 0

@@ -343,6 +343,14 @@ class ChainConfig:
     every training episode fresh). The APF flies ``hard_screen`` training episodes first to find them."""
     hard_screen: int = 4000
     """Training episodes the APF flies, once per run, to find its failures for ``hard_fraction`` (ours)."""
+    continue_episodes: bool = False
+    """Each stage's envs go on with the episodes the previous stage's left in flight (its simulator and pilots),
+    so a stage samples every phase of an episode (ours; false = the paper's setting as we read it: every stage
+    starts all its envs at step 0, and a stage of 1 M samples is 19 iterations of 24 steps per env at 256 envs and 9
+    learners: 456 steps, fewer than an episode that times out).
+    Needs ``chain.mode=simultaneous_shared``, where the learners and pilots stay the same between stages. A resumed
+    run starts the envs of the stage it resumes afresh; the anchor's APF (``chain.anchor_lr``), new in each stage,
+    starts its escape memory afresh on the episodes in flight."""
 
 
 @dataclass
@@ -582,6 +590,9 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
         raise ConfigError(f"{prefix}.hard_fraction", f"must be in [0, 1], got {chain.hard_fraction}")
     if chain.hard_fraction > 0 and chain.hard_screen < 1:
         raise ConfigError(f"{prefix}.hard_screen", f"must be at least 1 to find hard episodes, got {chain.hard_screen}")
+    if chain.continue_episodes and chain.mode != "simultaneous_shared":
+        raise ConfigError(f"{prefix}.continue_episodes", "keeps one simulator and its pilots from stage to stage: "
+                          f"needs {prefix}.mode=simultaneous_shared, got {chain.mode}")
     if chain.select_every > 0 and chain.mode == "simultaneous_independent":
         raise ConfigError(f"{prefix}.select_every", "is not available in mode simultaneous_independent")
 

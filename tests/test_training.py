@@ -1172,3 +1172,34 @@ def test_the_clipped_value_loss_holds_the_critic_back_and_the_option_lifts_it():
     # 20 Adam steps toward returns 50 above the values: rsl-rl's clip stops each sample's gradient once it is
     # clip_param (0.2) from its collected value (momentum carries it a little further); without it, twice as far
     assert 0 < clipped < 1.0 and free > 1.5 * clipped
+
+
+@pytest.mark.parametrize("carry", [False, True])
+def test_continued_episodes_carry_the_simulator_and_its_episodes_into_the_next_stage(tmp_path, monkeypatch, carry):
+    """``chain.continue_episodes``: a stage's envs start where the previous stage's stopped (the same simulator,
+    its step counters part-way through episodes); without it every stage starts a new simulator at step 0."""
+    import formation.chain as chain_module
+
+    seen = []
+
+    class Watched(LearnerVecEnv):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            seen.append((self.sim, self.sim.state.step.clone()))
+
+    monkeypatch.setattr(chain_module, "LearnerVecEnv", Watched)
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 60
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = \
+        "simultaneous_shared", 0, 512, 0
+    cfg.chain.continue_episodes = carry
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    trainer = chain_module.ChainTrainer(cfg, tmp_path / "run", progress=False)
+    trainer.run()
+    assert len(seen) == len(trainer.stages) == 2
+    (first, start1), (second, start2) = seen
+    assert (start1 == 0).all()
+    if carry:
+        assert second is first and (start2 > 0).any() and (start2 < cfg.env.max_steps).all()
+    else:
+        assert second is not first and (start2 == 0).all()

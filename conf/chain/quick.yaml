@@ -43,3 +43,5 @@ select_every: 0
 hard_fraction: 0.0
 # training episodes the APF flies once per run to find its failures, count (ours; used when hard_fraction > 0)
 hard_screen: 4000
+# each stage goes on with the episodes the last one left in flight; needs mode simultaneous_shared (ours; false = every stage starts its envs at step 0)
+continue_episodes: false
