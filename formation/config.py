@@ -16,6 +16,7 @@ ACTION_LIMITS = ("box", "ball")
 HEURISTIC_SCHEDULES = ("constant", "linear_decay", "off")
 APF_OUTPUTS = ("scale", "clip")
 SPLITS = ("train", "eval")
+TEAMMATE_CRASHES = ("terminal", "cutoff")
 
 
 class ConfigError(ValueError):
@@ -120,6 +121,11 @@ class RewardConfig:
     """Reward on a successful episode end (ours; paper: 0)."""
     collision_ends_episode: bool = True
     """A learner collision ends its training episode (ours: the paper does not say)."""
+    teammate_crash: str = "terminal"
+    """How a learner sees a training episode that another UAV's collision ended (ours): ``terminal``, an end
+    like its own (rsl-rl bootstraps nothing), or ``cutoff``, an end like the step limit's (rsl-rl's
+    ``time_outs``: the learner's value is bootstrapped there). Only learners that did not collide themselves
+    on that step are cut off; evaluation episodes are unchanged."""
 
 
 @dataclass
@@ -470,6 +476,7 @@ def validate_reward(reward: RewardConfig, prefix: str = "reward") -> None:
     _non_negative(f"{prefix}.velocity_tolerance", reward.velocity_tolerance)
     for key in ("alpha", "beta", "obstacle_scale", "progress_weight"):
         _non_negative(f"{prefix}.{key}", getattr(reward, key))
+    _choice(f"{prefix}.teammate_crash", reward.teammate_crash, TEAMMATE_CRASHES)
 
 
 def validate_heuristic(heuristic: HeuristicConfig, prefix: str = "heuristic") -> None:

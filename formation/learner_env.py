@@ -152,7 +152,11 @@ class LearnerVecEnv(VecEnv):
                         r.progress_weight, r.arrival_bonus)
         rewards = (terms.sum(-1) + extra).reshape(-1)
         dones = result.done.repeat_interleave(self.k)
-        extras = {"time_outs": result.timeout.repeat_interleave(self.k), "log": self._log(result)}
+        time_outs = result.timeout.unsqueeze(-1).expand(-1, self.k)
+        if r.teammate_crash == "cutoff":  # another UAV's collision ended it: bootstrap this learner's value
+            crash_end = result.done & ~result.success & ~result.timeout
+            time_outs = time_outs | (crash_end.unsqueeze(-1) & (result.cause[:, self._idx] == 0))
+        extras = {"time_outs": time_outs.reshape(-1), "log": self._log(result)}
         return self.get_observations(), rewards, dones, extras
 
     def take_labels(self) -> torch.Tensor:

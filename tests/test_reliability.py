@@ -349,6 +349,8 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["chain.continue_episodes=true"], "chain.continue_episodes=true: keeps one simulator and its pilots from stage "
                                        "to stage: needs chain.mode=simultaneous_shared, got chain"),
     (["ppo.reward_scale=0"], "ppo.reward_scale=0: must be a positive number"),
+    (["reward.teammate_crash=ignore"], "reward.teammate_crash=ignore: unknown value 'ignore'; choose one of "
+                                        "terminal, cutoff"),
     (["chain.anchor_lr=1e-3", "chain.anchor_until=0"], "chain.anchor_until=0: must be in (0, 1]"),
     (["chain.anchor_lr=1e-3", "chain.anchor_epochs=0"], "chain.anchor_epochs=0: must be at least 1"),
     (["experiment=ours_residual", "chain.anchor_lr=1e-3"], "chain.anchor_lr=1e-3: pulls the actor toward the APF"),

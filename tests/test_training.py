@@ -121,6 +121,20 @@ def test_learner_vecenv_speaks_rsl_rl():
     assert (venv.episode_length_buf == 0).all()  # reset in place
 
 
+@pytest.mark.parametrize("teammate_crash", ["terminal", "cutoff"])
+def test_a_teammates_crash_cuts_the_other_learners_off_only_with_the_option(teammate_crash):
+    env = EnvConfig(num_uavs=3)
+    venv = LearnerVecEnv(env, RewardConfig(teammate_crash=teammate_crash), HeuristicConfig(), Pilots(3, None), 2)
+    venv.sim.state.pos[0, 1, 2] = 0.12  # in env 0, UAV 1 dives into the ground; env 1 flies on
+    venv.sim._refresh_obs()
+    actions = torch.zeros(2, 3, 3)
+    actions[0, 1, 2] = -0.4
+    _, _, dones, extras = venv.step(actions.view(6, 3))
+    assert dones.tolist() == [True, True, True, False, False, False]
+    cut = teammate_crash == "cutoff"
+    assert extras["time_outs"].tolist() == [cut, False, cut, False, False, False]  # never the one that crashed
+
+
 def test_shared_learners_flatten_env_major():
     env = EnvConfig(num_uavs=3)
     pilots = Pilots(3, None)

@@ -33,3 +33,6 @@ progress_weight: 25.0
 arrival_bonus: 0.0
 # a learner collision ends its training episode, bool (ours: the paper does not say)
 collision_ends_episode: true
+# a training episode that another UAV's collision ended is, to a learner that did not collide, terminal (no
+# bootstrap) or cutoff (bootstrapped like the step limit), terminal|cutoff (ours: terminal; the paper does not say)
+teammate_crash: terminal
