@@ -64,6 +64,7 @@ declare -A ARM=(
   [ours_shared_dagger_escape_frozen_norm_gentle_continue_1024]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 chain.continue_episodes=true ppo.num_envs=1024"
   [ours_shared_dagger_escape_frozen_norm_gentle_lr]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4"
   [ours_shared_dagger_escape_frozen_norm_lr]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true ppo.learning_rate=1e-4"
+  [ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.beta=0 reward.velocity_bonus=0 reward.obstacle_scale=0 reward.alpha=0 reward.progress_weight=0 reward.arrival_bonus=100"
   [ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000"
   [ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.teammate_crash=cutoff"
   [ours_shared_dagger_escape_frozen_norm_gentle_lr_continue_1024]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 ppo.observe_escape=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 chain.continue_episodes=true ppo.num_envs=1024"
@@ -117,7 +118,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_frozen_norm_gentle ours_shared_dagger_escape_frozen_norm_gentle_continue_1024
        ours_shared_dagger_escape_frozen_norm_gentle_lr ours_shared_dagger_escape_frozen_norm_lr
        ours_shared_dagger_escape_frozen_norm_gentle_lr_no_formation ours_shared_dagger_escape_frozen_norm_gentle_lr_continue_1024
-       ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000"
+       ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000
+       ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
