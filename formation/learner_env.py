@@ -148,14 +148,15 @@ class LearnerVecEnv(VecEnv):
         self.timing["sim"] += t2 - t1
         terms = result.terms[:, self._idx]
         r = self.reward_cfg
-        extra = shaping(result.cause[:, self._idx], result.success.unsqueeze(-1), before, after, r.collision_penalty,
+        cause = result.cause[:, self._idx]
+        extra = shaping(cause, result.success.unsqueeze(-1), before, after, r.collision_penalty,
                         r.progress_weight, r.arrival_bonus)
         rewards = (terms.sum(-1) + extra).reshape(-1)
         dones = result.done.repeat_interleave(self.k)
         time_outs = result.timeout.unsqueeze(-1).expand(-1, self.k)
         if r.teammate_crash == "cutoff":  # another UAV's collision ended it: bootstrap this learner's value
-            crash_end = result.done & ~result.success & ~result.timeout
-            time_outs = time_outs | (crash_end.unsqueeze(-1) & (result.cause[:, self._idx] == 0))
+            crash_end = result.terminated & ~result.success
+            time_outs = time_outs | (crash_end.unsqueeze(-1) & (cause == 0))
         extras = {"time_outs": time_outs.reshape(-1), "log": self._log(result)}
         return self.get_observations(), rewards, dones, extras
 
