@@ -32,6 +32,7 @@ from formation.chain import (  # noqa: E402
 )
 from formation.controllers import Pilots  # noqa: E402
 from formation.evaluate import run_episodes  # noqa: E402
+from formation.geodesic import Route, route_grid  # noqa: E402
 from formation.imitation import apf_sequences, imitate  # noqa: E402
 from formation.learner_env import LearnerVecEnv  # noqa: E402
 from formation.metrics import summarize  # noqa: E402
@@ -44,7 +45,8 @@ def _models(cfg) -> tuple[torch.nn.Module, torch.nn.Module]:
     n = cfg.env.num_uavs
     device = torch.device(cfg.sim.device)
     monitor = escape_monitor(cfg, cfg.ppo.observe_escape, 1, device, "off")  # 3 more inputs with the option
-    pilots = Pilots(n, APF(cfg.apf, cfg.env, 1, n, device), monitor=monitor).assign(0, None)
+    route = Route(cfg.env, 1, n, device, route_grid(cfg.expert)) if cfg.ppo.observe_route else None
+    pilots = Pilots(n, APF(cfg.apf, cfg.env, 1, n, device), monitor=monitor, route=route).assign(0, None)
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 1)
     runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, cfg.sim.device)
     return runner.alg.actor, runner.alg.critic

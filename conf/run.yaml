@@ -6,6 +6,8 @@ defaults:
   - reward: paper
   - heuristic: paper
   - apf: tuned
+  # the imitation's teacher (ours): an APF config; apf@expert=geodesic is the planner that knows the forest
+  - apf@expert: tuned
   - eval: default
   - sim: cpu
   - chain: paper

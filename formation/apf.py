@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 
 from formation.config import APFConfig, EnvConfig
+from formation.geodesic import GeodesicFields
+from formation.patterns import formation_offsets
 from formation.sim import ForestSim, compiled
 
 
@@ -30,6 +32,11 @@ class APF:
 
     The output is scaled so its largest axis fits the action bound (``output=scale``) or clipped per axis
     (``clip``).
+
+    With ``goal=geodesic`` (ours) the target attraction follows the UAV's shortest path around every tree of the
+    forest (:mod:`formation.geodesic`): ``k_target`` times the vector (the horizontal descent direction times the
+    geodesic distance, the height difference), shortened to unit length beyond 1 m; the escape then measures
+    progress in that distance. The forest is known in full, so this is a privileged planner, not the paper's APF.
     """
 
     name = "apf"
@@ -45,6 +52,11 @@ class APF:
         self.escape_sign = torch.zeros(e, n, device=device)
         self.escape_from = torch.zeros(e, n, device=device)
         self.not_self = 1.0 - torch.eye(num_uavs, device=device)
+        self.fields = None
+        if cfg.goal == "geodesic":
+            offsets = torch.as_tensor(formation_offsets(env.pattern, num_uavs, env.spacing), dtype=torch.float32)
+            self.fields = GeodesicFields(env, offsets, num_envs, device, cfg.geodesic_cell, cfg.geodesic_band,
+                                         cfg.geodesic_cost)
         self._act = compiled(self._velocity, compile)
 
     def reset(self, env_ids: torch.Tensor) -> None:
@@ -52,8 +64,12 @@ class APF:
         self.escape_left[env_ids] = 0
         self.escape_sign[env_ids] = 0.0
         self.escape_from[env_ids] = 0.0
+        if self.fields is not None:
+            self.fields.forget(env_ids)
 
     def act(self, sim: ForestSim) -> torch.Tensor:
+        if self.fields is not None:
+            self.fields.update(sim)  # the fields of envs on a new episode (scipy, outside the compiled step)
         return self._act(sim)
 
     def escape_features(self) -> torch.Tensor:
@@ -71,7 +87,13 @@ class APF:
         pos = st.pos.contiguous()
         to_target = st.targets.contiguous() - pos
         dist = to_target.norm(dim=-1)
-        attract = cfg.k_slot * (sim.desired() - pos) + cfg.k_target * to_target / dist.clamp(min=1.0).unsqueeze(-1)
+        goal = to_target
+        if self.fields is not None:
+            along, direction = self.fields.descent(pos)
+            outside = (along == 0).unsqueeze(-1)  # off the grid, or on the target's cell: the straight line
+            goal = torch.where(outside, to_target, torch.cat((direction * along.unsqueeze(-1), to_target[..., 2:]), -1))
+            dist = goal.norm(dim=-1)
+        attract = cfg.k_slot * (sim.desired() - pos) + cfg.k_target * goal / dist.clamp(min=1.0).unsqueeze(-1)
         radial, gap = self._nearest_trees(sim, pos)
         taper = (dist / cfg.goal_taper).clamp(max=1.0).square() if cfg.goal_taper > 0 else torch.ones_like(dist)
         tree_push = self._tree_repulsion(radial, gap) * taper.unsqueeze(-1)

@@ -39,6 +39,7 @@ from formation.apf import APF
 from formation.config import ChainConfig, Config, PPOConfig, TrainConfig
 from formation.controllers import Pilots
 from formation.evaluate import run_episodes
+from formation.geodesic import Route, route_grid
 from formation.imitation import Anchor, apf_sequences, imitate
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
@@ -298,13 +299,21 @@ class ChainTrainer:
             state["finished"].append(stage.index)
             write_json(self.run_dir / STATE_FILE, state)
 
+    def _route(self, num_envs: int) -> Route | None:
+        """The route the policies observe (``ppo.observe_route``), or None."""
+        cfg = self.cfg
+        if not cfg.ppo.observe_route:
+            return None
+        return Route(cfg.env, num_envs, cfg.env.num_uavs, self.device, route_grid(cfg.expert))
+
     def _pilots(self, sim_envs: int, learners: list[int]) -> Pilots:
         cfg = self.cfg
         n = cfg.env.num_uavs
         apf = APF(cfg.apf, cfg.env, sim_envs, n, self.device, compile=cfg.sim.compile)
         base = apf if self.residual else None
         pilots = Pilots(n, apf, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step,
-                        monitor=escape_monitor(cfg, self.observe_escape, sim_envs, self.device, cfg.sim.compile, base))
+                        monitor=escape_monitor(cfg, self.observe_escape, sim_envs, self.device, cfg.sim.compile, base),
+                        route=self._route(sim_envs))
         frozen = {u: p for u, p in self.policies().items() if u not in learners}
         if frozen and cfg.chain.mode == "chain":
             pilots.assign(sorted(frozen), FrozenPolicies(frozen, self.device, observe=pilots.observations))
@@ -318,7 +327,7 @@ class ChainTrainer:
         learners = list(range(cfg.env.num_uavs)) if stage.uav < 0 else [stage.uav]
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
         sim, pilots = self._in_flight or (None, self._pilots(cfg.ppo.num_envs, learners))
-        teacher = (APF(cfg.apf, cfg.env, cfg.ppo.num_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
+        teacher = (APF(cfg.expert, cfg.env, cfg.ppo.num_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
                    if self.anchor_rate(stage, 0) > 0 else None)  # none where the anchor has ended
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
                              seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile, sim=sim,
@@ -510,7 +519,7 @@ class ChainTrainer:
                 else None)
         pilots = Pilots(n, None, base=base, observe_base=self.observe_base, base_from_step=self.base_from_step,
                         monitor=escape_monitor(cfg, self.observe_escape, cfg.ppo.num_envs, self.device,
-                                               cfg.sim.compile, base))
+                                               cfg.sim.compile, base), route=self._route(cfg.ppo.num_envs))
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
                              seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile,
                              episode_pool=self._hard_pool())
@@ -792,6 +801,7 @@ def policy_extras(cfg: TrainConfig) -> dict:
     return ({"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if ppo.residual == "apf" else {})
             | ({"observe_base": True} if ppo.observe_base else {})
             | ({"observe_escape": True} if ppo.observe_escape else {})
+            | ({"observe_route": route_grid(cfg.expert)} if ppo.observe_route else {})
             | ({"residual_from_step": ppo.residual_from_step} if ppo.residual_from_step else {}))
 
 
@@ -820,12 +830,18 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[Fore
     observe = bool(agreed("observe_base", "some policies observe their base's action and some do not"))
     escape = bool(agreed("observe_escape", "some policies observe the APF's escape state and some do not"))
     from_step = int(agreed("residual_from_step", "the policies start their corrections at different steps") or 0)
+    grids = {json.dumps(p.get("observe_route"), sort_keys=True) for p in policies.values()}
+    if len(grids) > 1:
+        raise PolicyError("some policies observe the route, or a route of another grid, and some do not: they come "
+                          "from different runs")
+    grid = json.loads(grids.pop()) if grids else None
 
     def build(sim: ForestSim) -> Pilots:
         apf = APF(cfg.apf, cfg.env, sim.num_envs, sim.num_uavs, sim.device, compile=sim.compile)
         base = apf if residual else None
         pilots = Pilots(sim.num_uavs, apf, base=base, observe_base=observe, base_from_step=from_step,
-                        monitor=escape_monitor(cfg, escape, sim.num_envs, sim.device, sim.compile, base))
+                        monitor=escape_monitor(cfg, escape, sim.num_envs, sim.device, sim.compile, base),
+                        route=Route(cfg.env, sim.num_envs, sim.num_uavs, sim.device, grid) if grid else None)
         if policies:
             pilots.assign(sorted(policies), FrozenPolicies(policies, sim.device, observe=pilots.observations))
         return pilots

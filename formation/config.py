@@ -15,6 +15,7 @@ PATTERNS = ("grid3x3_yz", "grid3x3_xy", "v", "line")
 ACTION_LIMITS = ("box", "ball")
 HEURISTIC_SCHEDULES = ("constant", "linear_decay", "off")
 APF_OUTPUTS = ("scale", "clip")
+APF_GOALS = ("target", "geodesic")
 SPLITS = ("train", "eval")
 TEAMMATE_CRASHES = ("terminal", "cutoff")
 
@@ -178,6 +179,15 @@ class APFConfig:
     """Tree repulsion is scaled by min(1, d_target / goal_taper)^2, m; 0 disables the taper."""
     output: str = "scale"
     """``scale``: shrink the vector so its largest axis fits the bound; ``clip``: clip each axis."""
+    goal: str = "target"
+    """``target``: the goal attraction points straight at the own target (SPEC 9); ``geodesic`` (ours, privileged):
+    down the shortest path to it around every tree of the forest (:mod:`formation.geodesic`)."""
+    geodesic_cell: float = 0.1
+    """Grid cell of the geodesic fields, m."""
+    geodesic_band: float = 0.3
+    """Clearance within which a geodesic path pays extra per metre, m."""
+    geodesic_cost: float = 3.0
+    """Extra cost per metre at zero clearance (falling quadratically to 0 at the band's edge)."""
 
 
 @dataclass
@@ -284,6 +294,10 @@ class PPOConfig:
     (:meth:`formation.apf.APF.escape_features`: the escape's turn, the fraction of its steps left, the turn kept
     for the next one; ours, needs ``apf.escape``). That APF flies nothing (unless it is a residual policy's base):
     it is memory the 33-dim observation lacks, computed from the UAV's own track, as on board."""
+    observe_route: bool = False
+    """The policies also observe each UAV's way to its target along the geodesic around every tree (ours,
+    privileged: :class:`formation.geodesic.Route`, 3 more inputs, last; its grid from ``expert``'s ``geodesic_*``).
+    A policy with it knows the forest through a planner, as a UAV with a map would; the paper's do not."""
     residual_from_step: int = 0
     """A residual policy's correction is applied from this step of an episode on, in training and evaluation; before
     it the UAV flies the APF alone (ours; 0 = from the start; needs ``residual=apf``). The APF's trajectory up to
@@ -377,6 +391,11 @@ class TrainConfig(Config):
 
     chain: ChainConfig = field(default_factory=ChainConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    expert: APFConfig = field(default_factory=APFConfig)
+    """The imitation's teacher (ours): the controller that labels the demonstrations of ``chain.imitation_steps``,
+    the DAgger rounds and the anchor (``conf/run.yaml``: ``apf@expert``, the tuned APF; ``apf@expert=geodesic``
+    the planner that knows the forest). ``apf`` stays what the teammates, the residual base, the escape monitor
+    and the comparison fly."""
     seed: int = 0
     """Seeds everything: network initialisation, PPO sampling and the training episode stream."""
     resume: bool = False
@@ -499,6 +518,11 @@ def validate_apf(apf: APFConfig, env: EnvConfig, prefix: str = "apf") -> None:
         if getattr(apf, key) < 1:
             raise ConfigError(f"{prefix}.{key}", f"must be at least 1, got {getattr(apf, key)}")
     _choice(f"{prefix}.output", apf.output, APF_OUTPUTS)
+    _choice(f"{prefix}.goal", apf.goal, APF_GOALS)
+    if not 0 < apf.geodesic_cell <= 0.25:
+        raise ConfigError(f"{prefix}.geodesic_cell", f"must be in (0, 0.25] m, got {apf.geodesic_cell}")
+    _positive(f"{prefix}.geodesic_band", apf.geodesic_band)
+    _non_negative(f"{prefix}.geodesic_cost", apf.geodesic_cost)
 
 
 def validate_eval(ev: EvalConfig, prefix: str = "eval") -> None:
@@ -620,6 +644,8 @@ def validate(cfg: Config) -> None:
         if cfg.ppo.residual_from_step >= cfg.env.max_steps:
             raise ConfigError("ppo.residual_from_step", f"must be below env.max_steps ({cfg.env.max_steps}): from "
                               f"step {cfg.ppo.residual_from_step} on no episode is left to correct")
+    if isinstance(getattr(cfg, "expert", None), APFConfig):
+        validate_apf(cfg.expert, cfg.env, "expert")
     if isinstance(getattr(cfg, "chain", None), ChainConfig):
         validate_chain(cfg.chain, cfg.env.num_uavs)
         if cfg.chain.mode == "simultaneous_independent" and cfg.chain.imitation_steps > 0:

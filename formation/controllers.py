@@ -59,10 +59,13 @@ class Pilots:
     With a ``monitor`` (an APF, ``ppo.observe_escape``) the policies also see its escape state
     (:meth:`formation.apf.APF.escape_features`, 3 more dims, after the base's action): the monitor is stepped along
     the flight, once per simulator state as the base is, and flies nothing unless it is the base itself.
+
+    With a ``route`` (:class:`formation.geodesic.Route`, ``ppo.observe_route``) they see each UAV's way along the
+    geodesic around the trees last (3 more dims).
     """
 
     def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None,
-                 observe_base: bool = False, base_from_step: int = 0, monitor=None):
+                 observe_base: bool = False, base_from_step: int = 0, monitor=None, route=None):
         if observe_base and base is None:
             raise ValueError("observe_base needs a base controller")
         if base_from_step and base is None:
@@ -75,7 +78,8 @@ class Pilots:
         self.base = base
         self.observe_base = observe_base
         self.monitor = monitor
-        self._keep = observe_base or monitor is not None
+        self.route = route
+        self._keep = observe_base or monitor is not None or route is not None
         """The observation is built once per simulator state (the base and the monitor act once per state)."""
         self._kept: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor] | None = None
         """(the sim.obs it belongs to, the base's action or None, the observation built from them)."""
@@ -132,7 +136,7 @@ class Pilots:
 
     def observations(self, sim: ForestSim) -> torch.Tensor:
         """What the policies observe, (E, N, D): ``sim.obs`` (D = 33), then the base's action with
-        ``observe_base`` (+3), then the monitor's escape state with a ``monitor`` (+3)."""
+        ``observe_base`` (+3), then the monitor's escape state with a ``monitor`` (+3), then the route (+3)."""
         return self._observed(sim)[2] if self._keep else sim.obs
 
     def _observed(self, sim: ForestSim) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
@@ -143,6 +147,8 @@ class Pilots:
                 if self.monitor is not self.base:
                     self.monitor.act(sim)  # advances its escape state along the flight; its action is not used
                 parts.append(self.monitor.escape_features())
+            if self.route is not None:
+                parts.append(self.route.features(sim))
             self._kept = (sim.obs, action, torch.cat(parts, dim=-1))
         return self._kept
 
@@ -155,3 +161,5 @@ class Pilots:
                     controllers.append(extra)
             for controller in controllers:
                 controller.reset(env_ids)
+            if self.route is not None:
+                self.route.reset(env_ids)

@@ -32,6 +32,7 @@ from tensordict import TensorDict
 
 from formation.apf import APF
 from formation.config import TrainConfig
+from formation.geodesic import Route, route_grid
 from formation.policies import FrozenPolicies, policy_from_actor
 from formation.sim import ForestSim
 
@@ -59,15 +60,21 @@ def policy_sequences(cfg: TrainConfig, actor: torch.nn.Module, num_envs: int, st
 
 def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, policy: dict | None
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every UAV flown by ``policy`` (the APF where None) and labelled by the APF, whose state follows the flight.
-    With ``ppo.observe_escape`` the observations end with that APF's escape state, as the policy sees it."""
+    """Every UAV flown by ``policy`` (the teacher where None) and labelled by the teacher (``cfg.expert``, the tuned
+    APF unless ``apf@expert`` picks another), whose state follows the flight. With ``ppo.observe_escape`` the
+    observations end with the APF's (``cfg.apf``) escape state, as the policy sees it."""
     device = torch.device(cfg.sim.device)
     n = cfg.env.num_uavs
     sim = ForestSim(cfg.env, cfg.reward, num_envs, device=device, split="train", seed=seed, auto_reset=True)
-    apf = APF(cfg.apf, cfg.env, num_envs, n, device)
+    teacher = APF(cfg.expert, cfg.env, num_envs, n, device)
+    # the escape state the policy observes is the APF's (cfg.apf); where the teacher is that APF it is the same object
+    apf = teacher if cfg.expert == cfg.apf or not cfg.ppo.observe_escape else APF(cfg.apf, cfg.env, num_envs, n, device)
+
+    route = Route(cfg.env, num_envs, n, device, route_grid(cfg.expert)) if cfg.ppo.observe_route else None
 
     def observe(sim: ForestSim) -> torch.Tensor:  # called after apf.act on the same state
-        return torch.cat([sim.obs, apf.escape_features()], dim=-1) if cfg.ppo.observe_escape else sim.obs
+        parts = [sim.obs] + ([apf.escape_features()] if cfg.ppo.observe_escape else [])
+        return torch.cat(parts + ([route.features(sim)] if route is not None else []), dim=-1)
 
     pilot = (None if policy is None else
              FrozenPolicies(dict.fromkeys(range(n), policy), cfg.sim.device, observe=observe))
@@ -75,7 +82,9 @@ def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, 
     first = torch.ones(num_envs, dtype=torch.bool, device=device)
     with torch.inference_mode():
         for _ in range(steps):
-            label = apf.act(sim)  # every call advances the APF's escape state along the flown trajectory
+            label = teacher.act(sim)  # every call advances the APF's escape state along the flown trajectory
+            if apf is not teacher:
+                apf.act(sim)
             seen = observe(sim)
             act = label if pilot is None else pilot.act(sim)
             obs.append(seen.reshape(-1, seen.shape[-1]).clone())
@@ -85,7 +94,11 @@ def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, 
             sim.step(act)
             first = sim.state.episode != before
             restarted = first.nonzero().squeeze(-1)
-            apf.reset(restarted)
+            teacher.reset(restarted)
+            if route is not None:
+                route.reset(restarted)
+            if apf is not teacher:
+                apf.reset(restarted)
             if pilot is not None:
                 pilot.reset(restarted)
     return torch.stack(obs).clone(), torch.stack(actions).clone(), torch.stack(starts).clone()  # usable by autograd

@@ -100,7 +100,8 @@ def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 
     if policy.get("observe_base") and policy.get("base") is None:
         raise PolicyError(f"policy file {path} observes a base controller but records none")
     parts = ([" + 3 (its base's action)"] if policy.get("observe_base") else []) + (
-        [" + 3 (the APF's escape state)"] if policy.get("observe_escape") else [])
+        [" + 3 (the APF's escape state)"] if policy.get("observe_escape") else []) + (
+        [" + 3 (its route)"] if policy.get("observe_route") else [])
     if obs_dim is not None and got_obs != obs_dim + 3 * len(parts):
         seen = f"{obs_dim}" + "".join(parts)
         raise PolicyError(f"policy file {path} expects {got_obs}-dim observations, the task gives {seen}")

@@ -92,6 +92,8 @@ declare -A ARM=(
   [ours_shared_residual_hard]="experiment=ours_residual chain.mode=simultaneous_shared chain.hard_fraction=0.5"
   [ours_shared_residual_late]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300"
   [ours_shared_residual_correlated]="experiment=ours_residual chain.mode=simultaneous_shared ppo.noise_correlation=0.95"
+  [ours_shared_dagger_route_select]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true chain.select_every=50"
+  [ours_shared_dagger_route]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true"
   [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
@@ -119,7 +121,7 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_frozen_norm_gentle_lr ours_shared_dagger_escape_frozen_norm_lr
        ours_shared_dagger_escape_frozen_norm_gentle_lr_no_formation ours_shared_dagger_escape_frozen_norm_gentle_lr_continue_1024
        ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000
-       ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse"
+       ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse ours_shared_dagger_route_select ours_shared_dagger_route"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
@@ -153,6 +155,20 @@ for arm in $ARMS; do
     copy_small "$dir" "$dst"
   done
 done
+
+# the planner that knows the forest (apf=geodesic), a reference beside the APF: its metrics and episodes only (no
+# config.yaml, so the report does not take it for an arm)
+if [[ " $ARMS " == *" ours_shared_dagger_route"* || -n "${REFERENCE:-}" ]]; then
+  ref="$RUNS/reference/planner"
+  if [[ ! -f "$ref/metrics.json" ]]; then
+    start=$(date +%s)
+    $PY runners/evaluate.py controller=apf apf=geodesic eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" \
+      eval.rollouts=false eval.progress=false ${ARGS:-} overwrite=true hydra.run.dir="$ref"
+    printf "%s\t%s\t%s\t%s\n" reference/planner - "$(( $(date +%s) - start ))" \
+      "runners/evaluate.py controller=apf apf=geodesic" >> "$OUT/timings.tsv"
+  fi
+  mkdir -p "$OUT/reference/planner" && cp "$ref"/{metrics.json,episodes.jsonl} "$OUT/reference/planner/"
+fi
 
 [[ "${REPORT:-1}" == 0 ]] && exit 0    # REPORT=0: leave the report to the last of several side-by-side calls
 echo "== report"

@@ -1,0 +1,96 @@
+"""The geodesic planner (apf.goal=geodesic): its distance fields, and how it flies against the straight-line APF."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from formation.apf import APF
+from formation.config import APFConfig, EnvConfig, RewardConfig
+from formation.geodesic import GeodesicFields, distance_fields
+from formation.sim import ForestSim
+from runners import common
+
+RADIUS = 0.3  # tree_radius + uav_radius
+
+
+def wall_with_a_gap(gap_y: float = 1.5) -> np.ndarray:
+    """Trees every 0.4 m along x = 2 from y = -3 to 3, but for a gap of 1 m around ``gap_y``."""
+    ys = np.arange(-3.0, 3.01, 0.4)
+    ys = ys[np.abs(ys - gap_y) > 0.55]
+    return np.stack([np.full_like(ys, 2.0), ys], -1)
+
+
+def test_the_field_goes_round_a_wall_through_its_gap():
+    trees = wall_with_a_gap()
+    origin, cell = np.array([-1.0, -4.0]), 0.05
+    shape = (121, 161)  # x from -1 to 5, y from -4 to 4
+    field = distance_fields(trees, np.array([[4.0, 0.0]]), RADIUS, origin, shape, cell, band=0.3, cost=3.0)[0]
+
+    def at(x: float, y: float) -> float:
+        return float(field[round((y - origin[1]) / cell), round((x - origin[0]) / cell)])
+
+    via_gap = 2 * np.hypot(2.0, 1.5)  # (0, 0) -> (2, 1.5) -> (4, 0): 5 m
+    assert at(4.0, 0.0) == pytest.approx(0.0, abs=1e-6)
+    assert via_gap - 0.05 < at(0.0, 0.0) < via_gap * 1.15  # 8-connected steps and the cost near trees add a little
+    assert at(0.0, 0.0) > at(2.0, 1.5) > at(4.0, 0.0)
+    assert at(0.0, 0.0) < at(0.0, -1.5)  # the far side of the wall from its gap is further, though as near straight
+
+
+def test_descending_the_field_reaches_the_target_without_touching_a_tree():
+    env = EnvConfig(num_uavs=1, pattern="line")
+    trees = wall_with_a_gap(gap_y=-1.0)
+    fields = GeodesicFields(env, torch.zeros(1, 3), 1, torch.device("cpu"), cell=0.05, band=0.3, cost=3.0)
+    target = np.array([[4.0, 0.0, 2.0]])
+    fields.fields[0] = torch.from_numpy(distance_fields(trees, target, RADIUS, fields.origin, fields.shape, 0.05,
+                                                        0.3, 3.0))
+    pos = torch.tensor([[[0.0, 0.0, 2.0]]])
+    closest = np.inf
+    for _ in range(400):
+        _, direction = fields.descent(pos)
+        pos[..., :2] += 0.04 * direction
+        closest = min(closest, np.hypot(*(trees - pos[0, 0, :2].numpy()).T).min())
+        if np.hypot(*(pos[0, 0, :2].numpy() - target[0, :2])) < 0.1:
+            break
+    assert np.hypot(*(pos[0, 0, :2].numpy() - target[0, :2])) < 0.1
+    assert closest > RADIUS  # through the gap at y = -1, never inside a tree's collision distance
+
+
+def fly(apf_cfg: APFConfig, episodes: int = 24) -> torch.Tensor:
+    """Success of every UAV flown by the APF of ``apf_cfg`` over training episodes 0 .. episodes - 1 (seed 0)."""
+    env = EnvConfig()
+    sim = ForestSim(env, RewardConfig(), episodes, device="cpu", split="train", seed=0, auto_reset=False)
+    apf = APF(apf_cfg, env, episodes, env.num_uavs, torch.device("cpu"))
+    success = torch.zeros(episodes, dtype=torch.bool)
+    with torch.inference_mode():
+        while not bool(sim.finished.all()):
+            result = sim.step(apf.act(sim))
+            success |= result.done & result.success
+    return success
+
+
+def test_the_planner_flies_where_the_straight_line_apf_without_escape_stops():
+    common.register_configs()
+    geodesic = common.check_config(common.compose("evaluate", ["apf=geodesic"])).apf
+    assert geodesic.goal == "geodesic"
+    planner, straight = fly(geodesic), fly(APFConfig(escape=False))
+    assert int(planner.sum()) >= 22  # of 24
+    assert int(planner.sum()) > int(straight.sum())
+
+
+def test_the_imitation_teacher_is_the_expert_group():
+    from formation.imitation import apf_sequences
+
+    common.register_configs()
+    overrides = ["experiment=ours_imitation", "chain.mode=simultaneous_shared", "env.num_uavs=3", "ppo.num_envs=4"]
+    plain = common.check_config(common.compose("run", overrides))
+    planned = common.check_config(common.compose("run", [*overrides, "apf@expert=geodesic"]))
+    assert plain.expert == plain.apf and planned.expert.goal == "geodesic" and planned.apf.goal == "target"
+    obs_a, act_a, _ = apf_sequences(plain, 4, 30, seed=1)
+    obs_b, act_b, _ = apf_sequences(planned, 4, 30, seed=1)
+    assert torch.equal(obs_a[0], obs_b[0])  # the same first states, labelled by two different teachers
+    assert not torch.allclose(act_a[0], act_b[0], atol=1e-3)
+    teacher = APF(planned.expert, planned.env, 4, 3, torch.device("cpu"))
+    sim = ForestSim(planned.env, planned.reward, 4, device="cpu", split="train", seed=1, auto_reset=True)
+    assert torch.allclose(teacher.act(sim).reshape(-1, 3), act_b[0], atol=1e-6)
