@@ -94,3 +94,44 @@ def test_the_imitation_teacher_is_the_expert_group():
     teacher = APF(planned.expert, planned.env, 4, 3, torch.device("cpu"))
     sim = ForestSim(planned.env, planned.reward, 4, device="cpu", split="train", seed=1, auto_reset=True)
     assert torch.allclose(teacher.act(sim).reshape(-1, 3), act_b[0], atol=1e-6)
+
+
+def test_policies_that_observe_the_route_fly_on_it_and_record_its_grid(tmp_path):
+    from formation.chain import make_frozen_pilots, policy_extras
+    from formation.config import TrainConfig
+    from formation.geodesic import Route, route_grid
+    from formation.imitation import apf_sequences
+    from formation.policies import PolicyError, load_policy, policy_forward, policy_from_actor, save_policy
+    from tests.test_training import make_actor
+
+    torch.manual_seed(0)
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.ppo.observe_route = 3, True
+    extras = policy_extras(cfg)
+    assert extras["observe_route"] == {"cell": 0.1, "band": 0.3, "cost": 3.0}
+    policy = policy_from_actor(make_actor(36, True), "relu") | extras
+    sim = ForestSim(cfg.env, RewardConfig(), 5, seed=1)
+    pilots = make_frozen_pilots(cfg, dict.fromkeys(range(3), policy))(sim)
+    reference = Route(cfg.env, 5, 3, sim.device, route_grid(cfg.expert))
+    for _ in range(3):
+        actions = pilots.actions(sim)
+        way = reference.features(sim)
+        assert (way.norm(dim=-1) <= 1.0 + 1e-5).all() and way.abs().sum() > 0
+        seen = torch.cat([sim.obs, way], dim=-1)
+        for u in range(3):
+            torch.testing.assert_close(actions[:, u], policy_forward(policy, seen[:, u]))
+        sim.step(actions)
+    other = policy | {"observe_route": {"cell": 0.05, "band": 0.3, "cost": 3.0}}
+    with pytest.raises(PolicyError, match="a route of another grid"):
+        make_frozen_pilots(cfg, {0: policy, 1: other})
+    path = tmp_path / "p.pt"
+    save_policy(policy, path)
+    assert load_policy(path, 33)["observe_route"]["cell"] == 0.1  # the task's 33 and the route's 3
+    plain = policy_from_actor(make_actor(33, True), "relu")
+    save_policy(plain | {"observe_route": extras["observe_route"]}, path)
+    with pytest.raises(PolicyError, match=r"the task gives 33 \+ 3 \(its route\)"):
+        load_policy(path, 33)
+    obs = apf_sequences(cfg, num_envs=4, steps=20, seed=5)[0]
+    assert obs.shape == (20, 12, 36)
+    cfg.ppo.observe_route = False
+    torch.testing.assert_close(obs[..., :33], apf_sequences(cfg, num_envs=4, steps=20, seed=5)[0])
