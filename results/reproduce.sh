@@ -94,6 +94,7 @@ declare -A ARM=(
   [ours_shared_residual_correlated]="experiment=ours_residual chain.mode=simultaneous_shared ppo.noise_correlation=0.95"
   [ours_shared_dagger_route_select]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true chain.select_every=50"
   [ours_shared_dagger_route]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true"
+  [ours_shared_dagger_route_gentle]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000"
   [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
@@ -121,7 +122,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_frozen_norm_gentle_lr ours_shared_dagger_escape_frozen_norm_lr
        ours_shared_dagger_escape_frozen_norm_gentle_lr_no_formation ours_shared_dagger_escape_frozen_norm_gentle_lr_continue_1024
        ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000
-       ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse ours_shared_dagger_route_select ours_shared_dagger_route"
+       ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse ours_shared_dagger_route_select ours_shared_dagger_route
+       ours_shared_dagger_route_gentle"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
