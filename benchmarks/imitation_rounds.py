@@ -45,7 +45,7 @@ def _models(cfg) -> tuple[torch.nn.Module, torch.nn.Module]:
     n = cfg.env.num_uavs
     device = torch.device(cfg.sim.device)
     monitor = escape_monitor(cfg, cfg.ppo.observe_escape, 1, device, "off")  # 3 more inputs with the option
-    route = Route(cfg.env, 1, n, device, route_grid(cfg.expert)) if cfg.ppo.observe_route else None
+    route = Route(cfg.env, 1, n, device, route_grid(cfg.teacher)) if cfg.ppo.observe_route else None
     pilots = Pilots(n, APF(cfg.apf, cfg.env, 1, n, device), monitor=monitor, route=route).assign(0, None)
     venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 1)
     runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, cfg.sim.device)

@@ -6,8 +6,8 @@ defaults:
   - reward: paper
   - heuristic: paper
   - apf: tuned
-  # the imitation's teacher (ours): an APF config; apf@expert=geodesic is the planner that knows the forest
-  - apf@expert: tuned
+  # the imitation's teacher (ours): null = the apf above; apf@expert=geodesic is the planner that knows the forest
+  - apf@expert: null
   - eval: default
   - sim: cpu
   - chain: paper

@@ -304,7 +304,7 @@ class ChainTrainer:
         cfg = self.cfg
         if not cfg.ppo.observe_route:
             return None
-        return Route(cfg.env, num_envs, cfg.env.num_uavs, self.device, route_grid(cfg.expert))
+        return Route(cfg.env, num_envs, cfg.env.num_uavs, self.device, route_grid(cfg.teacher))
 
     def _pilots(self, sim_envs: int, learners: list[int]) -> Pilots:
         cfg = self.cfg
@@ -327,7 +327,7 @@ class ChainTrainer:
         learners = list(range(cfg.env.num_uavs)) if stage.uav < 0 else [stage.uav]
         torch.manual_seed(cfg.seed * 100_003 + stage.index)
         sim, pilots = self._in_flight or (None, self._pilots(cfg.ppo.num_envs, learners))
-        teacher = (APF(cfg.expert, cfg.env, cfg.ppo.num_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
+        teacher = (APF(cfg.teacher, cfg.env, cfg.ppo.num_envs, cfg.env.num_uavs, self.device, compile=cfg.sim.compile)
                    if self.anchor_rate(stage, 0) > 0 else None)  # none where the anchor has ended
         venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, cfg.ppo.num_envs, device=self.device,
                              seed=cfg.seed * 100_003 + stage.index, compile=cfg.sim.compile, sim=sim,
@@ -801,7 +801,7 @@ def policy_extras(cfg: TrainConfig) -> dict:
     return ({"num_uavs": cfg.env.num_uavs} | ({"base": "apf"} if ppo.residual == "apf" else {})
             | ({"observe_base": True} if ppo.observe_base else {})
             | ({"observe_escape": True} if ppo.observe_escape else {})
-            | ({"observe_route": route_grid(cfg.expert)} if ppo.observe_route else {})
+            | ({"observe_route": route_grid(cfg.teacher)} if ppo.observe_route else {})
             | ({"residual_from_step": ppo.residual_from_step} if ppo.residual_from_step else {}))
 
 

@@ -296,8 +296,9 @@ class PPOConfig:
     it is memory the 33-dim observation lacks, computed from the UAV's own track, as on board."""
     observe_route: bool = False
     """The policies also observe each UAV's way to its target along the geodesic around every tree (ours,
-    privileged: :class:`formation.geodesic.Route`, 3 more inputs, last; its grid from ``expert``'s ``geodesic_*``).
-    A policy with it knows the forest through a planner, as a UAV with a map would; the paper's do not."""
+    privileged: :class:`formation.geodesic.Route`, 3 more inputs, last; its grid from the ``geodesic_*`` keys of
+    :attr:`TrainConfig.teacher`). A policy with it knows the forest through a planner, as a UAV with a map would; the
+    paper's do not."""
     residual_from_step: int = 0
     """A residual policy's correction is applied from this step of an episode on, in training and evaluation; before
     it the UAV flies the APF alone (ours; 0 = from the start; needs ``residual=apf``). The APF's trajectory up to
@@ -391,13 +392,18 @@ class TrainConfig(Config):
 
     chain: ChainConfig = field(default_factory=ChainConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    expert: APFConfig = field(default_factory=APFConfig)
+    expert: APFConfig | None = None
     """The imitation's teacher (ours): the controller that labels the demonstrations of ``chain.imitation_steps``,
-    the DAgger rounds and the anchor (``conf/run.yaml``: ``apf@expert``, the tuned APF; ``apf@expert=geodesic``
-    the planner that knows the forest). ``apf`` stays what the teammates, the residual base, the escape monitor
-    and the comparison fly."""
+    the DAgger rounds and the anchor. None (the default): ``apf`` itself, overrides and all; ``apf@expert=geodesic``:
+    the planner that knows the forest (any ``conf/apf`` preset, then ``expert.*`` overrides). ``apf`` stays what the
+    teammates, the residual base, the escape monitor and the comparison fly."""
     seed: int = 0
     """Seeds everything: network initialisation, PPO sampling and the training episode stream."""
+    @property
+    def teacher(self) -> APFConfig:
+        """The imitation's teacher: ``expert`` where set, else ``apf``."""
+        return self.expert if self.expert is not None else self.apf
+
     resume: bool = False
     """Continue the run in hydra.run.dir from its last finished stage or checkpoint."""
     overwrite: bool = False

@@ -5,7 +5,8 @@ minimum that only the escape gets it out of. With ``goal=geodesic`` (:class:`for
 UAV's shortest path to its target around the trees instead: a distance field with no local minimum but the target.
 The field is privileged: it is computed from every tree of the forest, not from the six that the observation holds,
 so the controller that uses it is a reference (how well could a controller that knows the forest fly?) and a
-teacher for the imitation start (``chain.imitation_expert=planner``), never a policy input.
+teacher for the imitation start (``apf@expert=geodesic``); ``ppo.observe_route`` gives a policy its direction
+(:class:`Route`).
 
 The trees are vertical cylinders taller than the flight band, so the field is horizontal. On a grid of ``cell`` m
 over the region the episodes can reach, a cell is blocked when its centre is closer to a tree axis than

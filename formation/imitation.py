@@ -60,17 +60,17 @@ def policy_sequences(cfg: TrainConfig, actor: torch.nn.Module, num_envs: int, st
 
 def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, policy: dict | None
                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Every UAV flown by ``policy`` (the teacher where None) and labelled by the teacher (``cfg.expert``, the tuned
-    APF unless ``apf@expert`` picks another), whose state follows the flight. With ``ppo.observe_escape`` the
+    """Every UAV flown by ``policy`` (the teacher where None) and labelled by the teacher (``cfg.teacher``: the APF
+    unless ``apf@expert`` picks another), whose state follows the flight. With ``ppo.observe_escape`` the
     observations end with the APF's (``cfg.apf``) escape state, as the policy sees it."""
     device = torch.device(cfg.sim.device)
     n = cfg.env.num_uavs
     sim = ForestSim(cfg.env, cfg.reward, num_envs, device=device, split="train", seed=seed, auto_reset=True)
-    teacher = APF(cfg.expert, cfg.env, num_envs, n, device)
+    teacher = APF(cfg.teacher, cfg.env, num_envs, n, device)
     # the escape state the policy observes is the APF's (cfg.apf); where the teacher is that APF it is the same object
-    apf = teacher if cfg.expert == cfg.apf or not cfg.ppo.observe_escape else APF(cfg.apf, cfg.env, num_envs, n, device)
+    apf = teacher if cfg.expert is None or not cfg.ppo.observe_escape else APF(cfg.apf, cfg.env, num_envs, n, device)
 
-    route = Route(cfg.env, num_envs, n, device, route_grid(cfg.expert)) if cfg.ppo.observe_route else None
+    route = Route(cfg.env, num_envs, n, device, route_grid(cfg.teacher)) if cfg.ppo.observe_route else None
 
     def observe(sim: ForestSim) -> torch.Tensor:  # called after apf.act on the same state
         parts = [sim.obs] + ([apf.escape_features()] if cfg.ppo.observe_escape else [])

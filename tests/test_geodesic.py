@@ -86,12 +86,15 @@ def test_the_imitation_teacher_is_the_expert_group():
     overrides = ["experiment=ours_imitation", "chain.mode=simultaneous_shared", "env.num_uavs=3", "ppo.num_envs=4"]
     plain = common.check_config(common.compose("run", overrides))
     planned = common.check_config(common.compose("run", [*overrides, "apf@expert=geodesic"]))
-    assert plain.expert == plain.apf and planned.expert.goal == "geodesic" and planned.apf.goal == "target"
+    assert plain.expert is None and plain.teacher is plain.apf
+    moved = common.check_config(common.compose("run", [*overrides, "apf.k_slot=0.5"]))
+    assert moved.teacher.k_slot == 0.5  # without apf@expert the teacher is the APF, overrides and all
+    assert planned.teacher.goal == "geodesic" and planned.apf.goal == "target"
     obs_a, act_a, _ = apf_sequences(plain, 4, 30, seed=1)
     obs_b, act_b, _ = apf_sequences(planned, 4, 30, seed=1)
     assert torch.equal(obs_a[0], obs_b[0])  # the same first states, labelled by two different teachers
     assert not torch.allclose(act_a[0], act_b[0], atol=1e-3)
-    teacher = APF(planned.expert, planned.env, 4, 3, torch.device("cpu"))
+    teacher = APF(planned.teacher, planned.env, 4, 3, torch.device("cpu"))
     sim = ForestSim(planned.env, planned.reward, 4, device="cpu", split="train", seed=1, auto_reset=True)
     assert torch.allclose(teacher.act(sim).reshape(-1, 3), act_b[0], atol=1e-6)
 
@@ -112,7 +115,7 @@ def test_policies_that_observe_the_route_fly_on_it_and_record_its_grid(tmp_path)
     policy = policy_from_actor(make_actor(36, True), "relu") | extras
     sim = ForestSim(cfg.env, RewardConfig(), 5, seed=1)
     pilots = make_frozen_pilots(cfg, dict.fromkeys(range(3), policy))(sim)
-    reference = Route(cfg.env, 5, 3, sim.device, route_grid(cfg.expert))
+    reference = Route(cfg.env, 5, 3, sim.device, route_grid(cfg.teacher))
     for _ in range(3):
         actions = pilots.actions(sim)
         way = reference.features(sim)
