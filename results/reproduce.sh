@@ -145,6 +145,7 @@ for arm in $ARMS; do
     # shellcheck disable=SC2206
     args=(${ARM[$arm]} seed="$seed" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" "${EXTRA[@]}")
     [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *imitation* ]] && args+=(chain.imitation_steps=640)
+    [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *select_every* ]] && args+=(chain.stage_eval_episodes=4)  # selection scores
     if [[ -f "$dir/eval/ppo/metrics.json" ]]; then
       echo "== $arm seed $seed: done, kept"
     else
