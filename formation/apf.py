@@ -6,7 +6,6 @@ import torch
 
 from formation.config import APFConfig, EnvConfig
 from formation.geodesic import GeodesicFields
-from formation.patterns import formation_offsets
 from formation.sim import ForestSim, compiled
 
 
@@ -54,8 +53,7 @@ class APF:
         self.not_self = 1.0 - torch.eye(num_uavs, device=device)
         self.fields = None
         if cfg.goal == "geodesic":
-            offsets = torch.as_tensor(formation_offsets(env.pattern, num_uavs, env.spacing), dtype=torch.float32)
-            self.fields = GeodesicFields(env, offsets, num_envs, device, cfg.geodesic_cell, cfg.geodesic_band,
+            self.fields = GeodesicFields(env, num_uavs, num_envs, device, cfg.geodesic_cell, cfg.geodesic_band,
                                          cfg.geodesic_cost)
         self._act = compiled(self._velocity, compile)
 
@@ -89,9 +87,7 @@ class APF:
         dist = to_target.norm(dim=-1)
         goal = to_target
         if self.fields is not None:
-            along, direction = self.fields.descent(pos)
-            outside = (along == 0).unsqueeze(-1)  # off the grid, or on the target's cell: the straight line
-            goal = torch.where(outside, to_target, torch.cat((direction * along.unsqueeze(-1), to_target[..., 2:]), -1))
+            goal = self.fields.way(pos, to_target)
             dist = goal.norm(dim=-1)
         attract = cfg.k_slot * (sim.desired() - pos) + cfg.k_target * goal / dist.clamp(min=1.0).unsqueeze(-1)
         radial, gap = self._nearest_trees(sim, pos)

@@ -28,6 +28,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from formation.config import EnvConfig
+from formation.patterns import formation_offsets
 
 PAD = 1.0
 """Margin of the grid around the forest box, the starts and the targets, m."""
@@ -98,19 +99,21 @@ class GeodesicFields:
     """Every UAV's field of every env, recomputed when the env's episode changes; sampled in batch.
 
     Args:
-        env: the task; offsets: the formation offsets (N, 3), for the grid's region.
+        env: the task (its pattern and spacing place the formation, for the grid's region).
         cell, band, cost: the grid and the cost near trees (module docstring).
     """
 
-    def __init__(self, env: EnvConfig, offsets: torch.Tensor, num_envs: int, device: torch.device, cell: float,
+    def __init__(self, env: EnvConfig, num_uavs: int, num_envs: int, device: torch.device | str, cell: float,
                  band: float, cost: float):
         self.env, self.cell, self.band, self.cost = env, cell, band, cost
-        lo, hi = region(env, offsets.cpu().numpy())
+        self.grid = {"cell": float(cell), "band": float(band), "cost": float(cost)}
+        """What :class:`Route` records in a policy file."""
+        device = torch.device(device)
+        lo, hi = region(env, np.asarray(formation_offsets(env.pattern, num_uavs, env.spacing), float))
         self.shape = (int(np.ceil((hi[0] - lo[0]) / cell)) + 1, int(np.ceil((hi[1] - lo[1]) / cell)) + 1)
         self.origin = lo
-        n = offsets.shape[0]
         nx, ny = self.shape
-        self.fields = torch.zeros(num_envs, n, ny, nx, device=device)
+        self.fields = torch.zeros(num_envs, num_uavs, ny, nx, device=device)
         self.episode = torch.full((num_envs,), -1, dtype=torch.int64, device=device)
         """The episode each env's fields belong to (-1: none yet, or reset since)."""
         span = torch.tensor([cell * (nx - 1), cell * (ny - 1)], device=device)
@@ -156,23 +159,33 @@ class GeodesicFields:
         return torch.where(inside, values[..., 0], 0.0), torch.where(inside.unsqueeze(-1), direction, 0.0)
 
 
+    def way(self, pos: torch.Tensor, to_target: torch.Tensor) -> torch.Tensor:
+        """Each UAV's way to its target (E, N, 3): the descent direction times the geodesic distance, then the height
+        difference of ``to_target``; ``to_target`` itself off the grid or on the target's cell."""
+        along, direction = self.descent(pos)
+        return torch.where((along == 0).unsqueeze(-1), to_target,
+                           torch.cat((direction * along.unsqueeze(-1), to_target[..., 2:]), -1))
+
+
 class Route:
     """What ``ppo.observe_route`` (ours, privileged) gives a policy: each UAV's way to its target along the geodesic,
-    3 more inputs. The vector is the horizontal descent direction times the geodesic distance, then the height
-    difference, shortened to unit length beyond 1 m (the planner's goal term over ``k_target``); the straight line
-    off the grid. A policy that takes it knows the forest through its planner, as a UAV with a map and a global
+    3 more inputs: :meth:`GeodesicFields.way` shortened to unit length beyond 1 m (the planner's goal term over
+    ``k_target``). A policy that takes it knows the forest through its planner, as a UAV with a map and a global
     planner would; the paper's policies do not.
 
     Args:
         grid: the fields' ``{"cell", "band", "cost"}`` (a policy file's ``observe_route`` records them).
+        fields: fields of that grid already kept for the same simulator (a planner teacher's), shared instead of
+            computed twice.
     """
 
-    def __init__(self, env: EnvConfig, num_envs: int, num_uavs: int, device: torch.device | str, grid: dict):
-        from formation.patterns import formation_offsets
-
-        offsets = torch.as_tensor(formation_offsets(env.pattern, num_uavs, env.spacing), dtype=torch.float32)
-        self.grid = {k: float(grid[k]) for k in ("cell", "band", "cost")}
-        self.fields = GeodesicFields(env, offsets, num_envs, torch.device(device), **self.grid)
+    def __init__(self, env: EnvConfig, num_envs: int, num_uavs: int, device: torch.device | str, grid: dict,
+                 fields: GeodesicFields | None = None):
+        grid = {k: float(grid[k]) for k in ("cell", "band", "cost")}
+        if fields is not None and fields.grid != grid:
+            raise ValueError(f"shared fields of grid {fields.grid} for a route of grid {grid}")
+        self.fields = fields or GeodesicFields(env, num_uavs, num_envs, device, **grid)
+        self.grid = grid
 
     def reset(self, env_ids: torch.Tensor) -> None:
         self.fields.forget(env_ids)
@@ -181,10 +194,7 @@ class Route:
         """(E, N, 3) for the simulator's current state."""
         self.fields.update(sim)
         pos = sim.state.pos.contiguous()
-        to_target = sim.state.targets.contiguous() - pos
-        along, direction = self.fields.descent(pos)
-        way = torch.where((along == 0).unsqueeze(-1), to_target,
-                          torch.cat((direction * along.unsqueeze(-1), to_target[..., 2:]), -1))
+        way = self.fields.way(pos, sim.state.targets.contiguous() - pos)
         return way / way.norm(dim=-1, keepdim=True).clamp(min=1.0)
 
 

@@ -70,7 +70,8 @@ def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, 
     # the escape state the policy observes is the APF's (cfg.apf); where the teacher is that APF it is the same object
     apf = teacher if cfg.expert is None or not cfg.ppo.observe_escape else APF(cfg.apf, cfg.env, num_envs, n, device)
 
-    route = Route(cfg.env, num_envs, n, device, route_grid(cfg.teacher)) if cfg.ppo.observe_route else None
+    route = (Route(cfg.env, num_envs, n, device, route_grid(cfg.teacher), fields=teacher.fields)  # a planner's, shared
+             if cfg.ppo.observe_route else None)
 
     def observe(sim: ForestSim) -> torch.Tensor:  # called after apf.act on the same state
         parts = [sim.obs] + ([apf.escape_features()] if cfg.ppo.observe_escape else [])
@@ -94,8 +95,8 @@ def _labelled_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int, 
             sim.step(act)
             first = sim.state.episode != before
             restarted = first.nonzero().squeeze(-1)
-            teacher.reset(restarted)
-            if route is not None:
+            teacher.reset(restarted)  # and the route's fields where they are the teacher's
+            if route is not None and route.fields is not teacher.fields:
                 route.reset(restarted)
             if apf is not teacher:
                 apf.reset(restarted)

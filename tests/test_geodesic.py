@@ -41,7 +41,7 @@ def test_the_field_goes_round_a_wall_through_its_gap():
 def test_descending_the_field_reaches_the_target_without_touching_a_tree():
     env = EnvConfig(num_uavs=1, pattern="line")
     trees = wall_with_a_gap(gap_y=-1.0)
-    fields = GeodesicFields(env, torch.zeros(1, 3), 1, torch.device("cpu"), cell=0.05, band=0.3, cost=3.0)
+    fields = GeodesicFields(env, 1, 1, torch.device("cpu"), cell=0.05, band=0.3, cost=3.0)
     target = np.array([[4.0, 0.0, 2.0]])
     fields.fields[0] = torch.from_numpy(distance_fields(trees, target, RADIUS, fields.origin, fields.shape, 0.05,
                                                         0.3, 3.0))
@@ -138,3 +138,9 @@ def test_policies_that_observe_the_route_fly_on_it_and_record_its_grid(tmp_path)
     assert obs.shape == (20, 12, 36)
     cfg.ppo.observe_route = False
     torch.testing.assert_close(obs[..., :33], apf_sequences(cfg, num_envs=4, steps=20, seed=5)[0])
+    cfg.expert = common.check_config(common.compose("evaluate", ["apf=geodesic"])).apf  # a planner teacher shares
+    cfg.ppo.observe_route = True                                                            # its fields with the route
+    shared = apf_sequences(cfg, num_envs=4, steps=20, seed=5)[0]
+    sim = ForestSim(cfg.env, cfg.reward, 4, device="cpu", split="train", seed=5, auto_reset=True)
+    torch.testing.assert_close(shared[0, :, 33:], Route(cfg.env, 4, 3, "cpu", route_grid(cfg.teacher)).features(sim)
+                               .reshape(-1, 3))
