@@ -54,7 +54,7 @@ class APF:
         self.fields = None
         if cfg.goal == "geodesic":
             self.fields = GeodesicFields(env, num_uavs, num_envs, device, cfg.geodesic_cell, cfg.geodesic_band,
-                                         cfg.geodesic_cost)
+                                         cfg.geodesic_cost, cfg.geodesic_map)
         self._act = compiled(self._velocity, compile)
 
     def reset(self, env_ids: torch.Tensor) -> None:

@@ -16,6 +16,7 @@ ACTION_LIMITS = ("box", "ball")
 HEURISTIC_SCHEDULES = ("constant", "linear_decay", "off")
 APF_OUTPUTS = ("scale", "clip")
 APF_GOALS = ("target", "geodesic")
+GEODESIC_MAPS = ("forest", "sensed")
 SPLITS = ("train", "eval")
 TEAMMATE_CRASHES = ("terminal", "cutoff")
 
@@ -188,6 +189,9 @@ class APFConfig:
     """Clearance within which a geodesic path pays extra per metre, m."""
     geodesic_cost: float = 3.0
     """Extra cost per metre at zero clearance (falling quadratically to 0 at the band's edge)."""
+    geodesic_map: str = "forest"
+    """What the geodesic fields know: ``forest`` (every tree, privileged) or ``sensed`` (ours: the trees any UAV of
+    the formation has sensed so far, a map built in flight; :mod:`formation.geodesic`)."""
 
 
 @dataclass
@@ -529,6 +533,7 @@ def validate_apf(apf: APFConfig, env: EnvConfig, prefix: str = "apf") -> None:
         raise ConfigError(f"{prefix}.geodesic_cell", f"must be in (0, 0.25] m, got {apf.geodesic_cell}")
     _positive(f"{prefix}.geodesic_band", apf.geodesic_band)
     _non_negative(f"{prefix}.geodesic_cost", apf.geodesic_cost)
+    _choice(f"{prefix}.geodesic_map", apf.geodesic_map, GEODESIC_MAPS)
 
 
 def validate_eval(ev: EvalConfig, prefix: str = "eval") -> None:

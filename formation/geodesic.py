@@ -17,6 +17,12 @@ UAV's distance to its target; a blocked cell takes its nearest free cell's dista
 so the field leads out of a tree's collision disc. One field per UAV of each env is computed when the env's episode
 changes (a scipy call per env, at most once an episode; the step itself is batched: bilinear samples of the
 fields by :func:`torch.nn.functional.grid_sample`).
+
+With ``map="sensed"`` (ours) the fields know only the trees sensed so far: a tree joins an env's map once any UAV
+of the formation has had its axis within ``env.sense_radius`` (the observation's range), and the env's fields are
+recomputed over the map at the step it grows (trees not yet sensed count as free space). That is a formation that
+shares what its UAVs see and plans over it, a map built in flight: no tree it has not sensed, but more than the
+six of one UAV's observation, and memory of them.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from formation.config import EnvConfig
+from formation.config import GEODESIC_MAPS, EnvConfig
 from formation.patterns import formation_offsets
 
 PAD = 1.0
@@ -101,13 +107,22 @@ class GeodesicFields:
     Args:
         env: the task (its pattern and spacing place the formation, for the grid's region).
         cell, band, cost: the grid and the cost near trees (module docstring).
+        map: ``forest`` (every tree) or ``sensed`` (the trees sensed so far, module docstring).
     """
 
     def __init__(self, env: EnvConfig, num_uavs: int, num_envs: int, device: torch.device | str, cell: float,
-                 band: float, cost: float):
-        self.env, self.cell, self.band, self.cost = env, cell, band, cost
-        self.grid = {"cell": float(cell), "band": float(band), "cost": float(cost)}
-        """What :class:`Route` records in a policy file."""
+                 band: float, cost: float, map: str = "forest"):
+        if map not in GEODESIC_MAPS:
+            raise ValueError(f"map must be one of {GEODESIC_MAPS}, got {map!r}")
+        self.env, self.cell, self.band, self.cost, self.map = env, cell, band, cost, map
+        self.grid = {"cell": float(cell), "band": float(band), "cost": float(cost)} | (
+            {"map": map} if map != "forest" else {})
+        """What :class:`Route` records in a policy file (``map`` only when it is not the whole forest, so the
+        files written before it read the same)."""
+        self.known: torch.Tensor | None = None
+        """Per env and tree slot, whether the map holds the tree (``map="sensed"``); (E, T) bool."""
+        self.recomputed = 0
+        """Envs whose fields were computed so far (a count, for the benchmarks)."""
         device = torch.device(device)
         lo, hi = region(env, np.asarray(formation_offsets(env.pattern, num_uavs, env.spacing), float))
         self.shape = (int(np.ceil((hi[0] - lo[0]) / cell)) + 1, int(np.ceil((hi[1] - lo[1]) / cell)) + 1)
@@ -129,15 +144,31 @@ class GeodesicFields:
         from formation.sim import PHANTOM
 
         st = sim.state
-        stale = (self.episode != st.episode).nonzero().squeeze(-1)
+        new_episode = self.episode != st.episode
+        if self.map == "sensed":
+            # any UAV's axis distance within the sensing radius, (E, N, T) -> (E, T)
+            gap = st.pos[..., None, :2] - st.trees[:, None]
+            sensed = ((gap * gap).sum(-1) <= self.env.sense_radius ** 2).any(1)
+            if self.known is None or self.known.shape != sensed.shape:
+                self.known = torch.zeros_like(sensed)
+            self.known[new_episode] = False
+            grown = (sensed & ~self.known).any(1)
+            self.known |= sensed
+            stale = (new_episode | grown).nonzero().squeeze(-1)
+        else:
+            stale = new_episode.nonzero().squeeze(-1)
         if len(stale) == 0:
             return
         trees, targets = st.trees.contiguous()[stale].cpu().numpy(), st.targets.contiguous()[stale].cpu().numpy()
+        keep = np.abs(trees).max(-1) < PHANTOM / 2
+        if self.known is not None:
+            keep &= self.known[stale].cpu().numpy()
         radius = self.env.tree_radius + self.env.uav_radius
-        fields = [distance_fields(t[np.abs(t).max(1) < PHANTOM / 2], g, radius, self.origin, self.shape, self.cell,
-                                  self.band, self.cost) for t, g in zip(trees, targets, strict=True)]
+        fields = [distance_fields(t[k], g, radius, self.origin, self.shape, self.cell, self.band, self.cost)
+                  for t, k, g in zip(trees, keep, targets, strict=True)]
         self.fields[stale] = torch.from_numpy(np.stack(fields)).to(self.fields.device)
         self.episode[stale] = st.episode[stale]
+        self.recomputed += len(stale)
 
     def descent(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The geodesic distance at each UAV (E, N) and the unit horizontal direction down the field (E, N, 2).
@@ -174,14 +205,16 @@ class Route:
     planner would; the paper's policies do not.
 
     Args:
-        grid: the fields' ``{"cell", "band", "cost"}`` (a policy file's ``observe_route`` records them).
+        grid: the fields' ``{"cell", "band", "cost"}`` and, when not the whole forest, ``"map"`` (a policy file's
+            ``observe_route`` records them).
         fields: fields of that grid already kept for the same simulator (a planner teacher's), shared instead of
             computed twice.
     """
 
     def __init__(self, env: EnvConfig, num_envs: int, num_uavs: int, device: torch.device | str, grid: dict,
                  fields: GeodesicFields | None = None):
-        grid = {k: float(grid[k]) for k in ("cell", "band", "cost")}
+        grid = {k: float(grid[k]) for k in ("cell", "band", "cost")} | (
+            {"map": grid["map"]} if grid.get("map", "forest") != "forest" else {})
         if fields is not None and fields.grid != grid:
             raise ValueError(f"shared fields of grid {fields.grid} for a route of grid {grid}")
         self.fields = fields or GeodesicFields(env, num_uavs, num_envs, device, **grid)
@@ -200,4 +233,5 @@ class Route:
 
 def route_grid(apf) -> dict:
     """The route's grid from an APF config's ``geodesic_*`` keys."""
-    return {"cell": apf.geodesic_cell, "band": apf.geodesic_band, "cost": apf.geodesic_cost}
+    return {"cell": apf.geodesic_cell, "band": apf.geodesic_band, "cost": apf.geodesic_cost} | (
+        {"map": apf.geodesic_map} if apf.geodesic_map != "forest" else {})

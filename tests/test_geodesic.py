@@ -144,3 +144,41 @@ def test_policies_that_observe_the_route_fly_on_it_and_record_its_grid(tmp_path)
     sim = ForestSim(cfg.env, cfg.reward, 4, device="cpu", split="train", seed=5, auto_reset=True)
     torch.testing.assert_close(shared[0, :, 33:], Route(cfg.env, 4, 3, "cpu", route_grid(cfg.teacher)).features(sim)
                                .reshape(-1, 3))
+
+
+def test_a_sensed_map_holds_the_trees_the_formation_has_seen_and_grows_as_it_flies():
+    common.register_configs()
+    cfg = common.check_config(common.compose("evaluate", ["apf=sensed"])).apf
+    assert cfg.geodesic_map == "sensed"
+    env = EnvConfig()
+    sim = ForestSim(env, RewardConfig(), 3, device="cpu", split="train", seed=2, auto_reset=False)
+    apf = APF(cfg, env, 3, env.num_uavs, torch.device("cpu"))
+    fields = apf.fields
+    assert fields.grid["map"] == "sensed"
+    radius = env.tree_radius + env.uav_radius
+    seen_before = None
+    for step in range(40):
+        actions = apf.act(sim)
+        trees, pos = sim.state.trees[:, : env.num_trees], sim.state.pos
+        gap = (trees[:, None] - pos[..., None, :2]).norm(dim=-1)  # (E, N, T)
+        near_now = (gap <= env.sense_radius).any(1)
+        known = fields.known[:, : env.num_trees]
+        assert (known | ~near_now).all()  # every tree in range now is on the map
+        if seen_before is not None:
+            assert (known | ~seen_before).all()  # and none leaves it
+        seen_before = known.clone()
+        if step in (0, 39):
+            for e in range(3):
+                own = distance_fields(trees[e][known[e]].numpy(), sim.state.targets[e].numpy(), radius,
+                                      fields.origin, fields.shape, fields.cell, fields.band, fields.cost)
+                torch.testing.assert_close(fields.fields[e], torch.from_numpy(own))
+        sim.step(actions)
+    assert 0 < int(seen_before.sum()) < 3 * env.num_trees  # some trees sensed, not the whole forest
+    forest = GeodesicFields(env, env.num_uavs, 3, "cpu", fields.cell, fields.band, fields.cost)
+    forest.update(sim)
+    assert not torch.allclose(forest.fields, fields.fields)
+    sim.reset(torch.arange(3))
+    apf.reset(torch.arange(3))
+    fields.update(sim)  # a new episode starts from what its starts sense alone
+    gap = (sim.state.trees[:, None, : env.num_trees] - sim.state.pos[..., None, :2]).norm(dim=-1)
+    assert torch.equal(fields.known[:, : env.num_trees], (gap <= env.sense_radius).any(1))

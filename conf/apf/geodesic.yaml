@@ -22,3 +22,5 @@ geodesic_cell: 0.1
 geodesic_band: 0.3
 # extra cost per metre at zero clearance, falling quadratically to 0 at the band's edge (ours)
 geodesic_cost: 3.0
+# what the fields know: forest (every tree, privileged) | sensed (the trees the formation has sensed so far) (ours)
+geodesic_map: forest
