@@ -78,8 +78,13 @@ def chain_order(chain: ChainConfig, num_uavs: int, pattern: str, spacing: float)
 
 
 def plan_stages(cfg: TrainConfig) -> list[Stage]:
-    """The stages of a run: (1 + rounds) passes over the order; one stage per UAV slot in every mode."""
+    """The stages of a run: (1 + rounds) passes over the order; one stage per UAV slot in every mode. Without PPO
+    (``chain.steps_per_stage=0``) only the stages that imitate: the first pass of a chain, the shared policy's first
+    stage (the others would copy their policy unchanged)."""
     order = chain_order(cfg.chain, cfg.env.num_uavs, cfg.env.pattern, cfg.env.spacing)
+    if cfg.chain.steps_per_stage == 0:
+        return [Stage(i, uav if cfg.chain.mode == "chain" else -1, 0)
+                for i, uav in enumerate(order if cfg.chain.mode == "chain" else order[:1])]
     stages = []
     for rnd in range(cfg.chain.rounds + 1):
         for uav in order:
@@ -250,7 +255,9 @@ class ChainTrainer:
         self.obs_dim = 3 + 6 + 3 * cfg.env.obs_trees + 6
         # every mode spends the same learner samples: in the simultaneous ones each env step teaches N UAVs
         samples_per_step = cfg.ppo.num_envs * (1 if cfg.chain.mode == "chain" else cfg.env.num_uavs)
-        self.iterations = max(1, math.ceil(cfg.chain.steps_per_stage / (samples_per_step * cfg.ppo.num_steps_per_env)))
+        # chain.steps_per_stage=0: no PPO at all, every stage keeps its imitated actor (validated to have one)
+        self.iterations = (max(1, math.ceil(cfg.chain.steps_per_stage / (samples_per_step * cfg.ppo.num_steps_per_env)))
+                           if cfg.chain.steps_per_stage > 0 else 0)
         self.samples_per_iteration = samples_per_step * cfg.ppo.num_steps_per_env
         self._demonstrations: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.residual = cfg.ppo.residual == "apf"
@@ -374,7 +381,7 @@ class ChainTrainer:
             if checkpoint is None:
                 self._imitate(runner, stage)
             warmup_until = self.cfg.chain.critic_warmup
-            if done_before < warmup_until:
+            if done_before < warmup_until and self.iterations > 0:
                 self._start_critic_warmup(runner)
         if cfg.ppo.freeze_normalizer:
             freeze_normalizer(runner.alg.actor)
@@ -383,7 +390,7 @@ class ChainTrainer:
                                    lambda it: self.anchor_rate(stage, it), seed=cfg.seed * 100_003 + stage.index,
                                    start_iteration=done_before)
         self._trim_log(stage, done_before)
-        venv.progress = done_before / self.iterations  # a resumed stage's heuristic schedule goes on where it stopped
+        venv.progress = done_before / max(1, self.iterations)  # a resumed stage's heuristic goes on where it stopped
         remaining = self.iterations - done_before
         if recorder is not None and done_before % cfg.chain.rollout_every == 0:
             recorder.arm()
@@ -419,7 +426,7 @@ class ChainTrainer:
         """``chain.anchor_lr`` at a stage's iteration (0-based): falling linearly with the run's iterations done, 0
         from ``chain.anchor_until`` of them on."""
         chain = self.cfg.chain
-        if chain.anchor_lr <= 0:
+        if chain.anchor_lr <= 0 or self.iterations == 0:
             return 0.0
         done = (stage.index * self.iterations + iteration) / (len(self.stages) * self.iterations)
         return chain.anchor_lr * max(0.0, 1.0 - done / chain.anchor_until)

@@ -327,7 +327,9 @@ class ChainConfig:
     order: list[int] | None = None
     """UAV training order; default the formation centre first, then the rest by index (ours)."""
     steps_per_stage: int = 1_000_000
-    """Learner env steps per stage, num_envs x steps (paper: 1 M)."""
+    """Learner env steps per stage, num_envs x steps (paper: 1 M). 0 (ours): no PPO, each policy is its imitation
+    (needs ``imitation_steps`` > 0 and a mode whose stages imitate: ``chain`` or ``simultaneous_shared``; the run
+    has only the stages that imitate, ``rounds`` aside)."""
     rounds: int = 3
     """Refinement passes after the first (paper: up to 3)."""
     stage_eval_episodes: int = 100
@@ -599,8 +601,11 @@ def validate_ppo(ppo: PPOConfig, prefix: str = "ppo") -> None:
 
 def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> None:
     _choice(f"{prefix}.mode", chain.mode, ("chain", "simultaneous_shared", "simultaneous_independent"))
-    if chain.steps_per_stage < 1:
-        raise ConfigError(f"{prefix}.steps_per_stage", f"must be at least 1, got {chain.steps_per_stage}")
+    if chain.steps_per_stage < 0:
+        raise ConfigError(f"{prefix}.steps_per_stage", f"must be zero or positive, got {chain.steps_per_stage}")
+    if chain.steps_per_stage == 0 and (chain.imitation_steps <= 0 or chain.mode == "simultaneous_independent"):
+        raise ConfigError(f"{prefix}.steps_per_stage", "0 (no PPO) needs an imitated start: chain.imitation_steps > 0 "
+                                                       "in mode chain or simultaneous_shared")
     if chain.rounds < 0:
         raise ConfigError(f"{prefix}.rounds", f"must be zero or positive, got {chain.rounds}")
     if chain.stage_eval_episodes < 0:

@@ -95,6 +95,8 @@ declare -A ARM=(
   [ours_shared_dagger_route_select]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true chain.select_every=50"
   [ours_shared_dagger_route]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true"
   [ours_shared_dagger_route_gentle]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000"
+  [ours_shared_dagger_route_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true chain.steps_per_stage=0"
+  [ours_shared_dagger_sensed_route_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=sensed ppo.observe_route=true chain.steps_per_stage=0"
   [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
@@ -123,7 +125,7 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_frozen_norm_gentle_lr_no_formation ours_shared_dagger_escape_frozen_norm_gentle_lr_continue_1024
        ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000
        ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse ours_shared_dagger_route_select ours_shared_dagger_route
-       ours_shared_dagger_route_gentle"
+       ours_shared_dagger_route_gentle ours_shared_dagger_route_no_ppo ours_shared_dagger_sensed_route_no_ppo"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
@@ -131,7 +133,8 @@ mkdir -p "$OUT"
 copy_small() {  # the files a reader needs, without checkpoints or recordings
   local src=$1 dst=$2
   mkdir -p "$dst/policies" "$dst/eval/ppo" "$dst/eval/apf"
-  cp "$src"/{config.yaml,run.json,state.json,train.jsonl} "$dst/"
+  cp "$src"/{config.yaml,run.json,state.json} "$dst/"
+  if [[ -f "$src/train.jsonl" ]]; then cp "$src/train.jsonl" "$dst/"; fi   # none without PPO (steps_per_stage=0)
   cp "$src"/policies/*.pt "$dst/policies/"
   if [[ -f "$src/hard_episodes.json" ]]; then cp "$src/hard_episodes.json" "$dst/"; fi   # chain.hard_fraction's
   for c in ppo apf; do cp "$src"/eval/$c/{metrics.json,episodes.jsonl} "$dst/eval/$c/"; done
@@ -146,6 +149,7 @@ for arm in $ARMS; do
     args=(${ARM[$arm]} seed="$seed" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" "${EXTRA[@]}")
     [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *imitation* ]] && args+=(chain.imitation_steps=640)
     [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *select_every* ]] && args+=(chain.stage_eval_episodes=4)  # selection scores
+    [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *steps_per_stage=0* ]] && args+=(chain.steps_per_stage=0)  # no PPO
     if [[ -f "$dir/eval/ppo/metrics.json" ]]; then
       echo "== $arm seed $seed: done, kept"
     else
@@ -159,19 +163,21 @@ for arm in $ARMS; do
   done
 done
 
-# the planner that knows the forest (apf=geodesic), a reference beside the APF: its metrics and episodes only (no
-# config.yaml, so the report does not take it for an arm)
-if [[ " $ARMS " == *" ours_shared_dagger_route"* || -n "${REFERENCE:-}" ]]; then
-  ref="$RUNS/reference/planner"
+# the planners, references beside the APF: apf=geodesic knows the forest, apf=sensed the trees sensed so far; their
+# metrics and episodes only (no config.yaml, so the report does not take them for arms)
+reference() {  # name, apf config
+  local ref="$RUNS/reference/$1"
   if [[ ! -f "$ref/metrics.json" ]]; then
     start=$(date +%s)
-    $PY runners/evaluate.py controller=apf apf=geodesic eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" \
+    $PY runners/evaluate.py controller=apf apf="$2" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" \
       eval.rollouts=false eval.progress=false ${ARGS:-} overwrite=true hydra.run.dir="$ref"
-    printf "%s\t%s\t%s\t%s\n" reference/planner - "$(( $(date +%s) - start ))" \
-      "runners/evaluate.py controller=apf apf=geodesic" >> "$OUT/timings.tsv"
+    printf "%s\t%s\t%s\t%s\n" "reference/$1" - "$(( $(date +%s) - start ))" \
+      "runners/evaluate.py controller=apf apf=$2" >> "$OUT/timings.tsv"
   fi
-  mkdir -p "$OUT/reference/planner" && cp "$ref"/{metrics.json,episodes.jsonl} "$OUT/reference/planner/"
-fi
+  mkdir -p "$OUT/reference/$1" && cp "$ref"/{metrics.json,episodes.jsonl} "$OUT/reference/$1/"
+}
+if [[ " $ARMS " == *" ours_shared_dagger_route"* || -n "${REFERENCE:-}" ]]; then reference planner geodesic; fi
+if [[ " $ARMS " == *"_sensed_"* || -n "${REFERENCE:-}" ]]; then reference planner_sensed sensed; fi
 
 [[ "${REPORT:-1}" == 0 ]] && exit 0    # REPORT=0: leave the report to the last of several side-by-side calls
 echo "== report"

@@ -312,6 +312,31 @@ def test_the_shared_policy_starts_from_the_apf_imitation_in_its_first_stage_only
     assert not (tmp_path / "run" / "stages" / trainer.stages[1].name / "imitation.json").exists()
 
 
+def test_no_ppo_keeps_the_imitated_actor_as_the_policy(tmp_path):
+    """``chain.steps_per_stage=0``: the run fits the shared actor and saves it with no PPO iteration; it equals the
+    policy of the same run whose PPO iterations train only the critic (a frozen actor, no normaliser)."""
+    from formation.chain import ChainTrainer
+
+    policies = {}
+    for steps in (0, 256):
+        cfg = TrainConfig()
+        cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+        cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = \
+            "simultaneous_shared", 0, steps, 0
+        cfg.chain.imitation_steps, cfg.chain.imitation_epochs, cfg.chain.critic_warmup = 160, 5, 100
+        cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+        trainer = ChainTrainer(cfg, tmp_path / str(steps), progress=False)
+        assert len(trainer.stages) == (1 if steps == 0 else 2)  # without PPO only the stage that imitates
+        trainer.stages = trainer.stages[:1]  # the imitated stage (the next one would train the actor)
+        trainer.run()
+        policies[steps] = trainer.policies()
+        rows = (tmp_path / str(steps) / "train.jsonl")
+        assert (not rows.exists()) if steps == 0 else len(rows.read_text().splitlines()) == trainer.iterations > 0
+    assert set(policies[0]) == {0, 1}
+    obs = torch.randn(64, 33)
+    torch.testing.assert_close(policy_forward(policies[0][0], obs), policy_forward(policies[256][0], obs))
+
+
 @pytest.mark.parametrize("freeze", [False, True])
 def test_a_frozen_normalizer_keeps_the_imitation_fits_statistics_through_every_stage(tmp_path, freeze):
     """``ppo.freeze_normalizer``: the actor's normaliser has seen the demonstrations only, at the end of the first
