@@ -102,7 +102,8 @@ def distance_fields(trees: np.ndarray, targets: np.ndarray, radius: float, origi
 
 
 class GeodesicFields:
-    """Every UAV's field of every env, recomputed when the env's episode changes; sampled in batch.
+    """Every UAV's field of every env, recomputed when the env's episode changes (and, over a sensed map, when the
+    map grows); sampled in batch.
 
     Args:
         env: the task (its pattern and spacing place the formation, for the grid's region).
@@ -140,7 +141,8 @@ class GeodesicFields:
         self.episode[env_ids] = -1
 
     def update(self, sim) -> None:
-        """Compute the fields of every env whose episode is not the one they were computed for."""
+        """Compute the fields of every env whose episode is not the one they were computed for, and with
+        ``map="sensed"`` of every env whose map a UAV has just added a tree to (at the state's positions)."""
         from formation.sim import PHANTOM
 
         st = sim.state
