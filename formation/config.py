@@ -300,9 +300,9 @@ class PPOConfig:
     it is memory the 33-dim observation lacks, computed from the UAV's own track, as on board."""
     observe_route: bool = False
     """The policies also observe each UAV's way to its target along the geodesic around every tree (ours,
-    privileged: :class:`formation.geodesic.Route`, 3 more inputs, last; its grid from the ``geodesic_*`` keys of
-    :attr:`TrainConfig.teacher`). A policy with it knows the forest through a planner, as a UAV with a map would; the
-    paper's do not."""
+    privileged: :class:`formation.geodesic.Route`, 3 more inputs, last; its grid and map from the ``geodesic_*`` keys
+    of :attr:`TrainConfig.teacher`). A policy with it knows the forest through a planner, as a UAV with a map would,
+    or with ``geodesic_map=sensed`` the trees its formation has sensed so far; the paper's do not."""
     residual_from_step: int = 0
     """A residual policy's correction is applied from this step of an episode on, in training and evaluation; before
     it the UAV flies the APF alone (ours; 0 = from the start; needs ``residual=apf``). The APF's trajectory up to
