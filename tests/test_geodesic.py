@@ -182,3 +182,26 @@ def test_a_sensed_map_holds_the_trees_the_formation_has_seen_and_grows_as_it_fli
     fields.update(sim)  # a new episode starts from what its starts sense alone
     gap = (sim.state.trees[:, None, : env.num_trees] - sim.state.pos[..., None, :2]).norm(dim=-1)
     assert torch.equal(fields.known[:, : env.num_trees], (gap <= env.sense_radius).any(1))
+
+
+def test_a_route_over_the_sensed_map_is_recorded_and_rebuilt_with_its_map():
+    from formation.chain import make_frozen_pilots, policy_extras
+    from formation.policies import PolicyError, policy_from_actor
+    from tests.test_training import make_actor
+
+    common.register_configs()
+    overrides = ["experiment=ours_imitation", "chain.mode=simultaneous_shared", "env.num_uavs=3",
+                 "ppo.observe_route=true"]
+    sensed = common.check_config(common.compose("run", [*overrides, "apf@expert=sensed"]))
+    forest = common.check_config(common.compose("run", [*overrides, "apf@expert=geodesic"]))
+    extras = policy_extras(sensed)
+    assert extras["observe_route"] == {"cell": 0.1, "band": 0.3, "cost": 3.0, "map": "sensed"}
+    assert policy_extras(forest)["observe_route"] == {"cell": 0.1, "band": 0.3, "cost": 3.0}  # as files before it
+    policy = policy_from_actor(make_actor(36, True), "relu") | extras
+    sim = ForestSim(sensed.env, RewardConfig(), 2, seed=1)
+    pilots = make_frozen_pilots(sensed, dict.fromkeys(range(3), policy))(sim)
+    pilots.actions(sim)
+    assert pilots.route.fields.map == "sensed" and pilots.route.fields.known is not None
+    other = policy | policy_extras(forest)
+    with pytest.raises(PolicyError, match="a route of another grid"):
+        make_frozen_pilots(sensed, {0: policy, 1: other})
