@@ -101,6 +101,12 @@ def distance_fields(trees: np.ndarray, targets: np.ndarray, radius: float, origi
     return dist.astype(np.float32)
 
 
+def grid_record(cell: float, band: float, cost: float, map: str = "forest") -> dict:
+    """The fields' grid as a policy file's ``observe_route`` records it: ``map`` only when it is not the whole
+    forest, so the files written before it read the same."""
+    return {"cell": float(cell), "band": float(band), "cost": float(cost)} | ({"map": map} if map != "forest" else {})
+
+
 class GeodesicFields:
     """Every UAV's field of every env, recomputed when the env's episode changes (and, over a sensed map, when the
     map grows); sampled in batch.
@@ -116,10 +122,8 @@ class GeodesicFields:
         if map not in GEODESIC_MAPS:
             raise ValueError(f"map must be one of {GEODESIC_MAPS}, got {map!r}")
         self.env, self.cell, self.band, self.cost, self.map = env, cell, band, cost, map
-        self.grid = {"cell": float(cell), "band": float(band), "cost": float(cost)} | (
-            {"map": map} if map != "forest" else {})
-        """What :class:`Route` records in a policy file (``map`` only when it is not the whole forest, so the
-        files written before it read the same)."""
+        self.grid = grid_record(cell, band, cost, map)
+        """What :class:`Route` records in a policy file."""
         self.known: torch.Tensor | None = None
         """Per env and tree slot, whether the map holds the tree (``map="sensed"``); (E, T) bool."""
         self.recomputed = 0
@@ -151,7 +155,7 @@ class GeodesicFields:
             # any UAV's axis distance within the sensing radius, (E, N, T) -> (E, T)
             gap = st.pos[..., None, :2] - st.trees[:, None]
             sensed = ((gap * gap).sum(-1) <= self.env.sense_radius ** 2).any(1)
-            if self.known is None or self.known.shape != sensed.shape:
+            if self.known is None:  # the simulator's tree slots, known at the first update
                 self.known = torch.zeros_like(sensed)
             self.known[new_episode] = False
             grown = (sensed & ~self.known).any(1)
@@ -215,8 +219,7 @@ class Route:
 
     def __init__(self, env: EnvConfig, num_envs: int, num_uavs: int, device: torch.device | str, grid: dict,
                  fields: GeodesicFields | None = None):
-        grid = {k: float(grid[k]) for k in ("cell", "band", "cost")} | (
-            {"map": grid["map"]} if grid.get("map", "forest") != "forest" else {})
+        grid = grid_record(grid["cell"], grid["band"], grid["cost"], grid.get("map", "forest"))
         if fields is not None and fields.grid != grid:
             raise ValueError(f"shared fields of grid {fields.grid} for a route of grid {grid}")
         self.fields = fields or GeodesicFields(env, num_uavs, num_envs, device, **grid)
@@ -235,5 +238,4 @@ class Route:
 
 def route_grid(apf) -> dict:
     """The route's grid from an APF config's ``geodesic_*`` keys."""
-    return {"cell": apf.geodesic_cell, "band": apf.geodesic_band, "cost": apf.geodesic_cost} | (
-        {"map": apf.geodesic_map} if apf.geodesic_map != "forest" else {})
+    return grid_record(apf.geodesic_cell, apf.geodesic_band, apf.geodesic_cost, apf.geodesic_map)

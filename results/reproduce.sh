@@ -166,7 +166,7 @@ done
 # the planners, references beside the APF: apf=geodesic knows the forest, apf=sensed the trees sensed so far; their
 # metrics and episodes only (no config.yaml, so the report does not take them for arms)
 reference() {  # name, apf config
-  local ref="$RUNS/reference/$1"
+  local ref="$RUNS/reference/$1" start
   if [[ ! -f "$ref/metrics.json" ]]; then
     start=$(date +%s)
     $PY runners/evaluate.py controller=apf apf="$2" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" \
