@@ -16,7 +16,7 @@ ACTION_LIMITS = ("box", "ball")
 HEURISTIC_SCHEDULES = ("constant", "linear_decay", "off")
 APF_OUTPUTS = ("scale", "clip")
 APF_GOALS = ("target", "geodesic")
-GEODESIC_MAPS = ("forest", "sensed")
+GEODESIC_MAPS = ("forest", "sensed", "own")
 SPLITS = ("train", "eval")
 TEAMMATE_CRASHES = ("terminal", "cutoff")
 
@@ -190,8 +190,9 @@ class APFConfig:
     geodesic_cost: float = 3.0
     """Extra cost per metre at zero clearance (falling quadratically to 0 at the band's edge)."""
     geodesic_map: str = "forest"
-    """What the geodesic fields know: ``forest`` (every tree, privileged) or ``sensed`` (ours: the trees any UAV of
-    the formation has sensed so far, a map built in flight; :mod:`formation.geodesic`)."""
+    """What the geodesic fields know: ``forest`` (every tree, privileged), ``sensed`` (ours: the trees any UAV of
+    the formation has sensed so far, a map built in flight) or ``own`` (ours: the trees each UAV has sensed itself,
+    no sharing; :mod:`formation.geodesic`)."""
 
 
 @dataclass
@@ -302,7 +303,8 @@ class PPOConfig:
     """The policies also observe each UAV's way to its target along the geodesic around every tree (ours,
     privileged: :class:`formation.geodesic.Route`, 3 more inputs, last; its grid and map from the ``geodesic_*`` keys
     of :attr:`TrainConfig.teacher`). A policy with it knows the forest through a planner, as a UAV with a map would,
-    or with ``geodesic_map=sensed`` the trees its formation has sensed so far; the paper's do not."""
+    or with ``geodesic_map=sensed`` the trees its formation has sensed so far (``own``: the trees that UAV has
+    sensed); the paper's do not."""
     residual_from_step: int = 0
     """A residual policy's correction is applied from this step of an episode on, in training and evaluation; before
     it the UAV flies the APF alone (ours; 0 = from the start; needs ``residual=apf``). The APF's trajectory up to

@@ -22,7 +22,9 @@ With ``map="sensed"`` (ours) the fields know only the trees sensed so far: a tre
 of the formation has had its axis within ``env.sense_radius`` (the observation's range), and the env's fields are
 recomputed over the map at the step it grows (trees not yet sensed count as free space). That is a formation that
 shares what its UAVs see and plans over it, a map built in flight: no tree it has not sensed, but more than the
-six of one UAV's observation, and memory of them.
+six of one UAV's observation, and memory of them. With ``map="own"`` (ours) each UAV's field knows only the trees
+that UAV itself has had within the sensing radius (no sharing: its own memory of its own sensing), recomputed for
+that UAV alone when its map grows.
 """
 
 from __future__ import annotations
@@ -114,7 +116,8 @@ class GeodesicFields:
     Args:
         env: the task (its pattern and spacing place the formation, for the grid's region).
         cell, band, cost: the grid and the cost near trees (module docstring).
-        map: ``forest`` (every tree) or ``sensed`` (the trees sensed so far, module docstring).
+        map: ``forest`` (every tree), ``sensed`` (the trees the formation has sensed so far) or ``own`` (the trees
+            each UAV has sensed so far; module docstring).
     """
 
     def __init__(self, env: EnvConfig, num_uavs: int, num_envs: int, device: torch.device | str, cell: float,
@@ -125,7 +128,8 @@ class GeodesicFields:
         self.grid = grid_record(cell, band, cost, map)
         """What :class:`Route` records in a policy file."""
         self.known: torch.Tensor | None = None
-        """Per env and tree slot, whether the map holds the tree (``map="sensed"``); (E, T) bool."""
+        """Per env and tree slot, whether the map holds the tree: (E, T) bool with ``map="sensed"``; per env, UAV and
+        tree slot, (E, N, T), with ``map="own"``."""
         self.recomputed = 0
         """Envs whose fields were computed so far (a count, for the benchmarks)."""
         device = torch.device(device)
@@ -145,36 +149,54 @@ class GeodesicFields:
         self.episode[env_ids] = -1
 
     def update(self, sim) -> None:
-        """Compute the fields of every env whose episode is not the one they were computed for, and with
-        ``map="sensed"`` of every env whose map a UAV has just added a tree to (at the state's positions)."""
-        from formation.sim import PHANTOM
-
+        """Compute the fields of every env whose episode is not the one they were computed for, and over a sensed
+        map those of every env (``sensed``) or UAV (``own``) whose map has just gained a tree (at the state's
+        positions)."""
         st = sim.state
         new_episode = self.episode != st.episode
-        if self.map == "sensed":
-            # any UAV's axis distance within the sensing radius, (E, N, T) -> (E, T)
-            gap = st.pos[..., None, :2] - st.trees[:, None]
-            sensed = ((gap * gap).sum(-1) <= self.env.sense_radius ** 2).any(1)
-            if self.known is None:  # the simulator's tree slots, known at the first update
-                self.known = torch.zeros_like(sensed)
-            self.known[new_episode] = False
-            grown = (sensed & ~self.known).any(1)
-            self.known |= sensed
-            stale = (new_episode | grown).nonzero().squeeze(-1)
-        else:
-            stale = new_episode.nonzero().squeeze(-1)
-        if len(stale) == 0:
+        if self.map == "forest":
+            self._compute(st, new_episode.nonzero().squeeze(-1), None, None)
             return
-        trees, targets = st.trees.contiguous()[stale].cpu().numpy(), st.targets.contiguous()[stale].cpu().numpy()
+        gap = st.pos[..., None, :2] - st.trees[:, None]
+        sensed = (gap * gap).sum(-1) <= self.env.sense_radius ** 2  # (E, N, T): a UAV's axis distance in range
+        if self.map == "sensed":
+            sensed = sensed.any(1)  # what the formation shares, (E, T)
+        if self.known is None:  # the simulator's tree slots, known at the first update
+            self.known = torch.zeros_like(sensed)
+        self.known[new_episode] = False
+        grown = (sensed & ~self.known).any(-1)  # (E,) or (E, N)
+        self.known |= sensed
+        if self.map == "sensed":
+            envs = (new_episode | grown).nonzero().squeeze(-1)
+            self._compute(st, envs, self.known[envs], None)
+            return
+        envs, uavs = (grown | new_episode[:, None]).nonzero(as_tuple=True)
+        self._compute(st, envs, self.known[envs, uavs], uavs)
+        self.episode[new_episode] = st.episode[new_episode]
+
+    def _compute(self, st, envs: torch.Tensor, known: torch.Tensor | None, uavs: torch.Tensor | None) -> None:
+        """The fields of these envs (``uavs`` None: every UAV's, over the env's map ``known`` (E', T) or the whole
+        forest) or of one UAV per entry (``uavs``, over that UAV's map ``known`` (E', T))."""
+        from formation.sim import PHANTOM
+
+        if len(envs) == 0:
+            return
+        trees, targets = st.trees.contiguous()[envs].cpu().numpy(), st.targets.contiguous()[envs].cpu().numpy()
+        if uavs is not None:
+            targets = targets[np.arange(len(envs)), uavs.cpu().numpy()][:, None]
         keep = np.abs(trees).max(-1) < PHANTOM / 2
-        if self.known is not None:
-            keep &= self.known[stale].cpu().numpy()
+        if known is not None:
+            keep &= known.cpu().numpy()
         radius = self.env.tree_radius + self.env.uav_radius
-        fields = [distance_fields(t[k], g, radius, self.origin, self.shape, self.cell, self.band, self.cost)
-                  for t, k, g in zip(trees, keep, targets, strict=True)]
-        self.fields[stale] = torch.from_numpy(np.stack(fields)).to(self.fields.device)
-        self.episode[stale] = st.episode[stale]
-        self.recomputed += len(stale)
+        fields = torch.from_numpy(np.stack([
+            distance_fields(t[k], g, radius, self.origin, self.shape, self.cell, self.band, self.cost)
+            for t, k, g in zip(trees, keep, targets, strict=True)])).to(self.fields.device)
+        if uavs is None:
+            self.fields[envs] = fields
+            self.episode[envs] = st.episode[envs]
+        else:
+            self.fields[envs, uavs] = fields[:, 0]
+        self.recomputed += len(envs)
 
     def descent(self, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The geodesic distance at each UAV (E, N) and the unit horizontal direction down the field (E, N, 2).

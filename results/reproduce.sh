@@ -97,6 +97,7 @@ declare -A ARM=(
   [ours_shared_dagger_route_gentle]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000"
   [ours_shared_dagger_route_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=geodesic ppo.observe_route=true chain.steps_per_stage=0"
   [ours_shared_dagger_sensed_route_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=sensed ppo.observe_route=true chain.steps_per_stage=0"
+  [ours_shared_dagger_own_route_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=own ppo.observe_route=true chain.steps_per_stage=0"
   [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
@@ -125,7 +126,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_frozen_norm_gentle_lr_no_formation ours_shared_dagger_escape_frozen_norm_gentle_lr_continue_1024
        ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000
        ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse ours_shared_dagger_route_select ours_shared_dagger_route
-       ours_shared_dagger_route_gentle ours_shared_dagger_route_no_ppo ours_shared_dagger_sensed_route_no_ppo"
+       ours_shared_dagger_route_gentle ours_shared_dagger_route_no_ppo ours_shared_dagger_sensed_route_no_ppo
+       ours_shared_dagger_own_route_no_ppo"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
@@ -163,8 +165,9 @@ for arm in $ARMS; do
   done
 done
 
-# the planners, references beside the APF: apf=geodesic knows the forest, apf=sensed the trees sensed so far; their
-# metrics and episodes only (no config.yaml, so the report does not take them for arms)
+# the planners, references beside the APF: apf=geodesic knows the forest, apf=sensed the trees sensed so far, apf=own
+# the trees each UAV has sensed itself; their metrics and episodes only (no config.yaml, so the report does not take
+# them for arms)
 reference() {  # name, apf config
   local ref="$RUNS/reference/$1" start
   if [[ ! -f "$ref/metrics.json" ]]; then
@@ -178,6 +181,7 @@ reference() {  # name, apf config
 }
 if [[ " $ARMS " == *" ours_shared_dagger_route"* || -n "${REFERENCE:-}" ]]; then reference planner geodesic; fi
 if [[ " $ARMS " == *"_sensed_"* || -n "${REFERENCE:-}" ]]; then reference planner_sensed sensed; fi
+if [[ " $ARMS " == *"_own_"* || -n "${REFERENCE:-}" ]]; then reference planner_own own; fi
 
 [[ "${REPORT:-1}" == 0 ]] && exit 0    # REPORT=0: leave the report to the last of several side-by-side calls
 echo "== report"

@@ -22,5 +22,6 @@ geodesic_cell: 0.1
 geodesic_band: 0.3
 # extra cost per metre at zero clearance, falling quadratically to 0 at the band's edge (ours)
 geodesic_cost: 3.0
-# what the fields know: forest (every tree, privileged) | sensed (the trees the formation has sensed so far) (ours)
+# what the fields know: forest (every tree, privileged) | sensed (the trees the formation has sensed so far) |
+# own (the trees each UAV has sensed itself) (ours)
 geodesic_map: forest

@@ -6,5 +6,6 @@ defaults:
   - geodesic
   - _self_
 
-# what the fields know: forest (every tree, privileged) | sensed (the trees the formation has sensed so far) (ours)
+# what the fields know: forest (every tree, privileged) | sensed (the trees the formation has sensed so far) |
+# own (the trees each UAV has sensed itself) (ours)
 geodesic_map: sensed
