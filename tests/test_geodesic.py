@@ -184,6 +184,42 @@ def test_a_sensed_map_holds_the_trees_the_formation_has_seen_and_grows_as_it_fli
     assert torch.equal(fields.known[:, : env.num_trees], (gap <= env.sense_radius).any(1))
 
 
+def test_each_uav_s_own_map_holds_what_it_has_sensed_itself_and_together_they_make_the_shared_map():
+    common.register_configs()
+    cfg = common.check_config(common.compose("evaluate", ["apf=own"])).apf
+    assert cfg.geodesic_map == "own"
+    env = EnvConfig()
+    sim = ForestSim(env, RewardConfig(), 3, device="cpu", split="train", seed=4, auto_reset=False)
+    apf = APF(cfg, env, 3, env.num_uavs, torch.device("cpu"))
+    fields = apf.fields
+    shared = GeodesicFields(env, env.num_uavs, 3, "cpu", fields.cell, fields.band, fields.cost, map="sensed")
+    assert fields.grid["map"] == "own"
+    radius = env.tree_radius + env.uav_radius
+    seen = torch.zeros(3, env.num_uavs, env.num_trees, dtype=torch.bool)
+    for step in range(40):
+        actions = apf.act(sim)
+        shared.update(sim)
+        trees, pos = sim.state.trees[:, : env.num_trees], sim.state.pos
+        seen |= (trees[:, None] - pos[..., None, :2]).norm(dim=-1) <= env.sense_radius  # (E, N, T), by hand
+        known = fields.known[..., : env.num_trees]
+        assert torch.equal(known, seen)  # each UAV's own sensing so far, nothing more
+        assert torch.equal(known.any(1), shared.known[:, : env.num_trees])  # together: the formation's map
+        if step in (0, 39):
+            for e in range(3):
+                for n in (0, 4, 8):
+                    own = distance_fields(trees[e][known[e, n]].numpy(), sim.state.targets[e, n : n + 1].numpy(),
+                                          radius, fields.origin, fields.shape, fields.cell, fields.band, fields.cost)
+                    torch.testing.assert_close(fields.fields[e, n], torch.from_numpy(own[0]))
+        sim.step(actions)
+    assert (seen.sum(-1) < seen.any(1, keepdim=True).sum(-1)).any()  # some UAV knows less than the formation
+    assert env.num_uavs * 3 < fields.recomputed  # UAVs replanned alone as their maps grew
+    sim.reset(torch.arange(3))
+    apf.reset(torch.arange(3))
+    fields.update(sim)  # a new episode starts from each start's own sensing
+    gap = (sim.state.trees[:, None, : env.num_trees] - sim.state.pos[..., None, :2]).norm(dim=-1)
+    assert torch.equal(fields.known[..., : env.num_trees], gap <= env.sense_radius)
+
+
 def test_a_route_over_the_sensed_map_is_recorded_and_rebuilt_with_its_map():
     from formation.chain import make_frozen_pilots, policy_extras
     from formation.policies import PolicyError, policy_from_actor
