@@ -230,7 +230,8 @@ class Route:
     """What ``ppo.observe_route`` (ours, privileged) gives a policy: each UAV's way to its target along the geodesic,
     3 more inputs: :meth:`GeodesicFields.way` shortened to unit length beyond 1 m (the planner's goal term over
     ``k_target``). A policy that takes it knows the forest through its planner, as a UAV with a map and a global
-    planner would, or, over a sensed map, the trees its formation has sensed so far; the paper's policies do not.
+    planner would, or, over a sensed map, the trees its formation has sensed so far (``own``: the trees that UAV has
+    sensed itself); the paper's policies do not.
 
     Args:
         grid: the fields' ``{"cell", "band", "cost"}`` and, when not the whole forest, ``"map"`` (a policy file's
