@@ -131,7 +131,8 @@ class GeodesicFields:
         """Per env and tree slot, whether the map holds the tree: (E, T) bool with ``map="sensed"``; per env, UAV and
         tree slot, (E, N, T), with ``map="own"``."""
         self.recomputed = 0
-        """Envs whose fields were computed so far (a count, for the benchmarks)."""
+        """Fields computed so far: an env's (all its UAVs' at once), or with ``map="own"`` one UAV's (a count, for
+        the benchmarks)."""
         device = torch.device(device)
         lo, hi = region(env, np.asarray(formation_offsets(env.pattern, num_uavs, env.spacing), float))
         self.shape = (int(np.ceil((hi[0] - lo[0]) / cell)) + 1, int(np.ceil((hi[1] - lo[1]) / cell)) + 1)
