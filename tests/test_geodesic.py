@@ -146,15 +146,21 @@ def test_policies_that_observe_the_route_fly_on_it_and_record_its_grid(tmp_path)
                                .reshape(-1, 3))
 
 
-def test_a_sensed_map_holds_the_trees_the_formation_has_seen_and_grows_as_it_flies():
+def sensed_planner(map: str, seed: int) -> tuple[EnvConfig, ForestSim, APF]:
+    """The planner of ``apf={map}`` over three training episodes of this seed, its config checked."""
     common.register_configs()
-    cfg = common.check_config(common.compose("evaluate", ["apf=sensed"])).apf
-    assert cfg.geodesic_map == "sensed"
+    cfg = common.check_config(common.compose("evaluate", [f"apf={map}"])).apf
+    assert cfg.geodesic_map == map
     env = EnvConfig()
-    sim = ForestSim(env, RewardConfig(), 3, device="cpu", split="train", seed=2, auto_reset=False)
+    sim = ForestSim(env, RewardConfig(), 3, device="cpu", split="train", seed=seed, auto_reset=False)
     apf = APF(cfg, env, 3, env.num_uavs, torch.device("cpu"))
+    assert apf.fields.grid["map"] == map
+    return env, sim, apf
+
+
+def test_a_sensed_map_holds_the_trees_the_formation_has_seen_and_grows_as_it_flies():
+    env, sim, apf = sensed_planner("sensed", seed=2)
     fields = apf.fields
-    assert fields.grid["map"] == "sensed"
     radius = env.tree_radius + env.uav_radius
     seen_before = None
     for step in range(40):
@@ -185,15 +191,9 @@ def test_a_sensed_map_holds_the_trees_the_formation_has_seen_and_grows_as_it_fli
 
 
 def test_each_uav_s_own_map_holds_what_it_has_sensed_itself_and_together_they_make_the_shared_map():
-    common.register_configs()
-    cfg = common.check_config(common.compose("evaluate", ["apf=own"])).apf
-    assert cfg.geodesic_map == "own"
-    env = EnvConfig()
-    sim = ForestSim(env, RewardConfig(), 3, device="cpu", split="train", seed=4, auto_reset=False)
-    apf = APF(cfg, env, 3, env.num_uavs, torch.device("cpu"))
+    env, sim, apf = sensed_planner("own", seed=4)
     fields = apf.fields
     shared = GeodesicFields(env, env.num_uavs, 3, "cpu", fields.cell, fields.band, fields.cost, map="sensed")
-    assert fields.grid["map"] == "own"
     radius = env.tree_radius + env.uav_radius
     seen = torch.zeros(3, env.num_uavs, env.num_trees, dtype=torch.bool)
     for step in range(40):
