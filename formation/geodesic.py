@@ -155,24 +155,24 @@ class GeodesicFields:
         positions)."""
         st = sim.state
         new_episode = self.episode != st.episode
-        if self.map == "forest":
-            self._compute(st, new_episode.nonzero().squeeze(-1), None, None)
-            return
-        gap = st.pos[..., None, :2] - st.trees[:, None]
-        sensed = (gap * gap).sum(-1) <= self.env.sense_radius ** 2  # (E, N, T): a UAV's axis distance in range
-        if self.map == "sensed":
-            sensed = sensed.any(1)  # what the formation shares, (E, T)
-        if self.known is None:  # the simulator's tree slots, known at the first update
-            self.known = torch.zeros_like(sensed)
-        self.known[new_episode] = False
-        grown = (sensed & ~self.known).any(-1)  # (E,) or (E, N)
-        self.known |= sensed
-        if self.map == "sensed":
-            envs = (new_episode | grown).nonzero().squeeze(-1)
-            self._compute(st, envs, self.known[envs], None)
-            return
-        envs, uavs = (grown | new_episode[:, None]).nonzero(as_tuple=True)
-        self._compute(st, envs, self.known[envs, uavs], uavs)
+        envs, known, uavs = new_episode.nonzero().squeeze(-1), None, None
+        if self.map != "forest":
+            gap = st.pos[..., None, :2] - st.trees[:, None]
+            sensed = (gap * gap).sum(-1) <= self.env.sense_radius ** 2  # (E, N, T): a UAV's axis distance in range
+            if self.map == "sensed":
+                sensed = sensed.any(1)  # what the formation shares, (E, T)
+            if self.known is None:  # the simulator's tree slots, known at the first update
+                self.known = torch.zeros_like(sensed)
+            self.known[new_episode] = False
+            grown = (sensed & ~self.known).any(-1)  # (E,) or (E, N)
+            self.known |= sensed
+            if self.map == "sensed":
+                envs = (new_episode | grown).nonzero().squeeze(-1)
+                known = self.known[envs]
+            else:
+                envs, uavs = (grown | new_episode[:, None]).nonzero(as_tuple=True)
+                known = self.known[envs, uavs]
+        self._compute(st, envs, known, uavs)
         self.episode[new_episode] = st.episode[new_episode]
 
     def _compute(self, st, envs: torch.Tensor, known: torch.Tensor | None, uavs: torch.Tensor | None) -> None:
@@ -194,7 +194,6 @@ class GeodesicFields:
             for t, k, g in zip(trees, keep, targets, strict=True)])).to(self.fields.device)
         if uavs is None:
             self.fields[envs] = fields
-            self.episode[envs] = st.episode[envs]
         else:
             self.fields[envs, uavs] = fields[:, 0]
         self.recomputed += len(envs)
