@@ -99,6 +99,7 @@ declare -A ARM=(
   [ours_shared_dagger_sensed_route_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=sensed ppo.observe_route=true chain.steps_per_stage=0"
   [ours_shared_dagger_own_route_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=own ppo.observe_route=true chain.steps_per_stage=0"
   [ours_shared_dagger_own_gru_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=4 apf@expert=own ppo.rnn_hidden_dim=64 chain.steps_per_stage=0"
+  [ours_shared_dagger_own_gru_rounds6_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=6 apf@expert=own ppo.rnn_hidden_dim=64 chain.steps_per_stage=0"
   [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
@@ -128,7 +129,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_frozen_norm_gentle_lr_cutoff ours_shared_dagger_escape_frozen_norm_gentle_lr_crash1000
        ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse ours_shared_dagger_route_select ours_shared_dagger_route
        ours_shared_dagger_route_gentle ours_shared_dagger_route_no_ppo ours_shared_dagger_sensed_route_no_ppo
-       ours_shared_dagger_own_route_no_ppo ours_shared_dagger_own_gru_no_ppo"
+       ours_shared_dagger_own_route_no_ppo ours_shared_dagger_own_gru_no_ppo
+       ours_shared_dagger_own_gru_rounds6_no_ppo"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
