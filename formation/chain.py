@@ -167,10 +167,23 @@ def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num
             yield RolloutStorage.Batch(**batch)
 
 
+def foreach_optimizer(optimizer: torch.optim.Optimizer) -> torch.optim.Optimizer:
+    """Have ``optimizer`` (rsl-rl's Adam) step all its parameters with torch's multi-tensor kernels.
+
+    On CPU torch defaults to one small kernel per operation and parameter (about 10 per parameter and step; 13
+    parameters, 20 steps per PPO update); the multi-tensor path gives the same parameters bit for bit (tested).
+    """
+    for group in optimizer.param_groups:
+        if "foreach" in group:
+            group["foreach"] = True
+    return optimizer
+
+
 class StageRunner(OnPolicyRunner):
     """rsl-rl's OnPolicyRunner with atomic, code-free checkpoints, a per-iteration hook, its PPO update's
     mini-batches gathered once per update instead of once per epoch (same batches: ``gather_once_mini_batches``),
-    and the rewards PPO stores scaled by ``train_cfg["reward_scale"]`` (its logger sees them unscaled)."""
+    its Adam on torch's multi-tensor kernels (same steps: ``foreach_optimizer``), and the rewards PPO stores
+    scaled by ``train_cfg["reward_scale"]`` (its logger sees them unscaled)."""
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str,
                  on_iteration: Callable[[int, dict], None] | None = None):
@@ -182,6 +195,15 @@ class StageRunner(OnPolicyRunner):
             self.alg.process_env_step = lambda obs, rewards, dones, extras: store(obs, rewards * reward_scale, dones,
                                                                                    extras)
         self.alg.storage.mini_batch_generator = MethodType(gather_once_mini_batches, self.alg.storage)
+        foreach_optimizer(self.alg.optimizer)
+        load_alg = self.alg.load
+
+        def load_and_keep_foreach(*args, **kwargs):  # loading an optimizer state replaces its groups' options
+            out = load_alg(*args, **kwargs)
+            foreach_optimizer(self.alg.optimizer)
+            return out
+
+        self.alg.load = load_and_keep_foreach
         self.on_iteration = on_iteration
         self.anchor: Anchor | None = None
         """``chain.anchor_lr``: the imitation step after every PPO update, or None."""

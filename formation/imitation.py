@@ -120,7 +120,7 @@ def fit_actor(actor: torch.nn.Module, obs: torch.Tensor, actions: torch.Tensor, 
     a normaliser that matches the fitted weights (:func:`imitate` does).
     """
     params = list(actor.mlp.parameters())
-    optimizer = torch.optim.Adam(params, lr=lr)
+    optimizer = torch.optim.Adam(params, lr=lr, foreach=True)
     gen = torch.Generator().manual_seed(seed)
     loss_sum, batches = 0.0, 0
     for _ in range(epochs):
@@ -153,7 +153,8 @@ def fit_recurrent_actor(actor: torch.nn.Module, obs: torch.Tensor, actions: torc
     gru = actor.rnn.rnn
     if not isinstance(gru, torch.nn.GRU):
         raise TypeError(f"the recurrent imitation fit takes a GRU actor, got {type(gru).__name__}")
-    optimizer = torch.optim.Adam(list(gru.parameters()) + list(actor.mlp.parameters()), lr=lr)
+    optimizer = torch.optim.Adam(list(gru.parameters()) + list(actor.mlp.parameters()), lr=lr,
+                                 foreach=True)
     gen = torch.Generator().manual_seed(seed)
     keep = (~starts).to(obs.dtype).unsqueeze(-1)  # (T, B, 1): 0 where the GRU state restarts
     loss_sum, batches = 0.0, 0
@@ -244,7 +245,7 @@ class Anchor:
         self.num_mini_batches, self.epochs = num_mini_batches, epochs
         self.recurrent = bool(getattr(actor, "is_recurrent", False))
         self.params = list(actor.mlp.parameters()) + (list(actor.rnn.parameters()) if self.recurrent else [])
-        self.optimizer = torch.optim.Adam(self.params, lr=1e-3)
+        self.optimizer = torch.optim.Adam(self.params, lr=1e-3, foreach=True)
         self.gen = torch.Generator().manual_seed(seed)
         self.iteration = start_iteration
         self.last: dict[str, float] = {"anchor_lr": 0.0}

@@ -177,6 +177,41 @@ def test_gathered_once_mini_batches_equal_rsl_rls_own_and_the_runner_uses_them()
     assert StageRunner(venv, train_cfg_dict(ppo), None, "cpu").alg.use_mixed_precision  # the option reaches rsl-rl
 
 
+def test_the_runners_multi_tensor_adam_steps_as_rsl_rls_own_and_survives_a_load(tmp_path):
+    env = EnvConfig(num_uavs=3, max_steps=20)
+    pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
+    ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=3, num_learning_epochs=2)
+    runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+    alg = runner.alg
+    assert all(group["foreach"] for group in alg.optimizer.param_groups)
+    with torch.inference_mode():
+        obs = venv.get_observations()
+        for _ in range(ppo.num_steps_per_env):
+            obs, rewards, dones, extras = venv.step(alg.act(obs))
+            alg.process_env_step(obs, rewards, dones, extras)
+        alg.compute_returns(obs)
+    start = {k: v.clone() for k, v in alg.actor.state_dict().items()}
+    start_critic = {k: v.clone() for k, v in alg.critic.state_dict().items()}
+    after = {}
+    for foreach in (True, False):
+        alg.actor.load_state_dict(start)
+        alg.critic.load_state_dict(start_critic)
+        alg.optimizer.state.clear()
+        for group in alg.optimizer.param_groups:
+            group["foreach"] = foreach
+        torch.manual_seed(5)
+        for _ in range(2):  # the second update steps Adam with moments
+            alg.update()
+        after[foreach] = [p.detach().clone() for p in alg.optimizer.param_groups[0]["params"]]
+    for a, b in zip(after[True], after[False], strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert any(not torch.equal(a, start[k]) for k, a in alg.actor.state_dict().items())  # the updates moved it
+    runner.save(str(tmp_path / "model.pt"))  # saved with foreach off (set above), loaded: on again
+    runner.load(str(tmp_path / "model.pt"))
+    assert all(group["foreach"] for group in alg.optimizer.param_groups)
+
+
 def test_heuristic_is_added_to_the_learner_action_before_clipping():
     env = EnvConfig(num_uavs=2)
     pilots = Pilots(2, None)
