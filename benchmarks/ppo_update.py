@@ -22,12 +22,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from formation.apf import APF  # noqa: E402
-from formation.chain import StageRunner, train_cfg_dict  # noqa: E402
-from formation.config import TrainConfig  # noqa: E402
-from formation.controllers import Pilots  # noqa: E402
+from benchmarks.train_throughput import build_stage, collect  # noqa: E402
 from formation.host import retain_freed_memory  # noqa: E402
-from formation.learner_env import LearnerVecEnv  # noqa: E402
 
 
 def main() -> None:
@@ -40,18 +36,9 @@ def main() -> None:
         parser.error("--envs, --repeats and --threads must be at least 1")
     torch.set_num_threads(args.threads)
     retain_freed_memory()
-    cfg = TrainConfig()
-    cfg.ppo.num_envs = args.envs
-    n, device = cfg.env.num_uavs, torch.device("cpu")
-    pilots = Pilots(n, APF(cfg.apf, cfg.env, args.envs, n, device, compile="auto")).assign(4, None)
-    venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, args.envs, device=device, compile="auto")
-    alg = StageRunner(venv, train_cfg_dict(cfg.ppo), None, "cpu").alg
-    with torch.inference_mode():
-        obs = venv.get_observations()
-        for _ in range(cfg.ppo.num_steps_per_env):
-            obs, rewards, dones, extras = venv.step(alg.act(obs))
-            alg.process_env_step(obs, rewards, dones, extras)
-        alg.compute_returns(obs)
+    cfg, _, venv, runner = build_stage(args.envs, "auto")
+    collect(runner, venv, cfg.ppo.num_steps_per_env)
+    alg = runner.alg
     alg.update()  # warm-up; Adam now has moments, as in every update after a stage's first
     start = (copy.deepcopy(alg.actor.state_dict()), copy.deepcopy(alg.critic.state_dict()),
              {p: {k: v.clone() for k, v in s.items()} for p, s in alg.optimizer.state.items()}, alg.learning_rate)

@@ -43,45 +43,58 @@ from formation.host import retain_freed_memory  # noqa: E402
 from formation.learner_env import LearnerVecEnv  # noqa: E402
 from formation.policies import FrozenPolicies, policy_from_actor  # noqa: E402
 
+LEARNER = 4
+"""The UAV that learns (the formation's centre, the chain's first)."""
 
-def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False,
-            gather: str = "once", apf: str = "compiled", distribution: str = "axis") -> dict:
+
+def build_stage(num_envs: int, compile_mode: str, mixed_precision: bool = False, apf: str = "compiled",
+                distribution: str = "axis") -> tuple[TrainConfig, Pilots, LearnerVecEnv, StageRunner]:
+    """One chain stage on CPU: UAV 4 learns, the APF flies the other 8 (``benchmarks/ppo_update.py`` uses it too)."""
     cfg = TrainConfig()
     cfg.ppo.num_envs = num_envs
     cfg.ppo.mixed_precision = mixed_precision
     device = torch.device("cpu")
     n = cfg.env.num_uavs
-    learner = 4
     pilots = Pilots(n, APF(cfg.apf, cfg.env, num_envs, n, device, compile=compile_mode if apf == "compiled" else "off"))
-    venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots.assign(learner, None), num_envs, device=device,
+    venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots.assign(LEARNER, None), num_envs, device=device,
                          compile=compile_mode)
     train_cfg = train_cfg_dict(cfg.ppo)
     if distribution == "rsl":
         train_cfg["actor"]["distribution_cfg"]["class_name"] = "GaussianDistribution"
-    runner = StageRunner(venv, train_cfg, None, "cpu")
+    return cfg, pilots, venv, StageRunner(venv, train_cfg, None, "cpu")
+
+
+def collect(runner: StageRunner, venv: LearnerVecEnv, steps: int) -> None:
+    """One rollout of ``steps`` per env into the runner's storage, and its returns (rsl-rl's loop)."""
+    with torch.inference_mode():
+        obs = venv.get_observations()
+        for _ in range(steps):
+            actions = runner.alg.act(obs)
+            obs, rewards, dones, extras = venv.step(actions)
+            runner.alg.process_env_step(obs, rewards, dones, extras)
+        runner.alg.compute_returns(obs)
+
+
+def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False,
+            gather: str = "once", apf: str = "compiled", distribution: str = "axis") -> dict:
+    cfg, pilots, venv, runner = build_stage(num_envs, compile_mode, mixed_precision, apf, distribution)
     if gather == "rsl":
         runner.alg.storage.mini_batch_generator = MethodType(RolloutStorage.mini_batch_generator, runner.alg.storage)
     if teammates == "policies":
         policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation)
-        mates = [u for u in range(n) if u != learner]
-        pilots.assign(mates, FrozenPolicies({u: policy for u in mates}, device))
+        mates = [u for u in range(cfg.env.num_uavs) if u != LEARNER]
+        pilots.assign(mates, FrozenPolicies({u: policy for u in mates}, torch.device("cpu")))
     # the loop of rsl-rl's OnPolicyRunner.learn, timed part by part
     rows = []
     for it in range(iterations + 1):
         venv.timing.update(sim=0.0, teammates=0.0)
         start = time.perf_counter()
-        with torch.inference_mode():
-            obs = venv.get_observations()
-            for _ in range(cfg.ppo.num_steps_per_env):
-                actions = runner.alg.act(obs)
-                obs, rewards, dones, extras = venv.step(actions)
-                runner.alg.process_env_step(obs, rewards, dones, extras)
-            runner.alg.compute_returns(obs)
-        collect = time.perf_counter() - start
+        collect(runner, venv, cfg.ppo.num_steps_per_env)
+        collected = time.perf_counter() - start
         runner.alg.update()
         total = time.perf_counter() - start
         if it > 0:  # the first iteration warms up (and compiles)
-            rows.append({"total": total, "collect": collect, "learn": total - collect, **venv.timing})
+            rows.append({"total": total, "collect": collected, "learn": total - collected, **venv.timing})
     med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
     samples = num_envs * cfg.ppo.num_steps_per_env
     med["learner_other"] = med["collect"] - med["sim"] - med["teammates"]

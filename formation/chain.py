@@ -167,16 +167,14 @@ def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num
             yield RolloutStorage.Batch(**batch)
 
 
-def foreach_optimizer(optimizer: torch.optim.Optimizer) -> torch.optim.Optimizer:
+def foreach_optimizer(optimizer: torch.optim.Optimizer) -> None:
     """Have ``optimizer`` (rsl-rl's Adam) step all its parameters with torch's multi-tensor kernels.
 
-    On CPU torch defaults to one small kernel per operation and parameter (about 10 per parameter and step; 13
-    parameters, 20 steps per PPO update); the multi-tensor path gives the same parameters bit for bit (tested).
+    On CPU torch defaults to small kernels per operation and parameter (13 parameters, 20 steps per PPO update with
+    the default network and mini-batches); the multi-tensor path gives the same parameters bit for bit (tested).
     """
     for group in optimizer.param_groups:
-        if "foreach" in group:
-            group["foreach"] = True
-    return optimizer
+        group["foreach"] = True
 
 
 class StageRunner(OnPolicyRunner):

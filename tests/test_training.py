@@ -193,13 +193,15 @@ def test_the_runners_multi_tensor_adam_steps_as_rsl_rls_own_and_survives_a_load(
         alg.compute_returns(obs)
     start = {k: v.clone() for k, v in alg.actor.state_dict().items()}
     start_critic = {k: v.clone() for k, v in alg.critic.state_dict().items()}
+    lr = alg.learning_rate
     after = {}
     for foreach in (True, False):
         alg.actor.load_state_dict(start)
         alg.critic.load_state_dict(start_critic)
         alg.optimizer.state.clear()
+        alg.learning_rate = lr
         for group in alg.optimizer.param_groups:
-            group["foreach"] = foreach
+            group["foreach"], group["lr"] = foreach, lr
         torch.manual_seed(5)
         for _ in range(2):  # the second update steps Adam with moments
             alg.update()
