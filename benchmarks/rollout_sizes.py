@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from formation.rollouts import McapWriter, RrdWriter, World  # noqa: E402
+from formation.rollouts import SERIES, McapWriter, RrdWriter, World, series_component  # noqa: E402
 from runners import common  # noqa: E402
 from runners.evaluate import pilots_for, run_episodes  # noqa: E402
 
@@ -78,8 +78,13 @@ def main() -> None:
         send, log = rerun.RecordingStream.send_columns, rerun.RecordingStream.log
 
         def rrd(leave_out: str) -> float:
-            def keep_send(self, entity, *a, **kw):
-                return None if entity.endswith(leave_out) else send(self, entity, *a, **kw)
+            """Size with one entity left out, or (``series``) the five scalar series of the ``uavs`` entity."""
+            series = {series_component(name) for name in SERIES}
+
+            def keep_send(self, entity, *a, columns=(), **kw):
+                if leave_out == "series":
+                    columns = [c for c in columns if str(c.component_descriptor()) not in series]
+                return None if entity.endswith(leave_out) else send(self, entity, *a, columns=columns, **kw)
 
             def keep_log(self, entity, *a, **kw):
                 return None if entity.endswith(leave_out) else log(self, entity, *a, **kw)
@@ -95,9 +100,9 @@ def main() -> None:
 
         whole = rrd("/nothing")
         print(f"rollouts.rrd             {whole:7.2f} MB")
-        for entity in ("uavs", "scalars", "formation", "trail", "trees", "targets"):
-            print(f"  /episodes/*/{entity:<24} {whole - rrd('/' + entity):6.2f} MB")
-
+        for entity in ("/uavs", "series", "/formation", "/trail", "/trees", "/targets"):
+            what = "the five series (in uavs)" if entity == "series" else f"/episodes/*{entity}"
+            print(f"  {what:<36} {whole - rrd(entity):6.2f} MB")
 
 if __name__ == "__main__":
     main()

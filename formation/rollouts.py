@@ -399,8 +399,11 @@ SCENE_SCHEMA = _schema("foxglove.SceneUpdate", {
         "models": _arr({"type": "object"})}})})
 
 
-ZSTD_LEVEL = 1
-"""zstd level of the MCAP chunks (1 compresses these fixed-width messages better than 3, and faster)."""
+ZSTD_PARAMS = {"strategy": 5, "window_log": 22, "hash_log": 17, "chain_log": 16, "search_log": 1, "min_match": 4}
+"""zstd parameters of the MCAP chunks: the lazy2 strategy (5) with a short search. On these fixed-width messages
+the chunks come out about 17% smaller than at level 1 and 23% smaller than at the default level 3, and take about
+6x level 1's time, in a worker thread (``python benchmarks/mcap_compression.py RUN_DIR`` compares them). The window
+(4 MiB) holds a whole chunk."""
 CHUNK_BYTES = 4 << 20
 """Uncompressed size of an MCAP chunk, bytes, reached at an episode's end (larger chunks compress a little
 better)."""
@@ -490,7 +493,7 @@ class McapWriter:
         self._streams = {"/uav/state": _Stream(), "/scene": _Stream(), "/episode/start": _Stream()}
         self._stream_of = {"/uav/state": "/uav/state", "/scene": "/scene", "/episode/start": "/episode/start",
                            "/episode/end": "/episode/start"}
-        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+        self._zstd = zstandard.ZstdCompressor(compression_params=zstandard.ZstdCompressionParameters(**ZSTD_PARAMS))
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunks")
         self._closed: list = []
         self._clock = 0
@@ -521,8 +524,8 @@ class McapWriter:
     def _flush(self, name: str, at_least: int = 0) -> None:
         """Close a stream's pending records into one chunk, if they hold at least ``at_least`` bytes.
 
-        The records and their message indexes were built as numpy bytes. The chunk is compressed (zstd level 1:
-        smaller and faster than the Writer's level 3 on these messages) and checksummed in a worker thread,
+        The records and their message indexes were built as numpy bytes. The chunk is compressed (zstd with
+        :data:`ZSTD_PARAMS`) and checksummed in a worker thread,
         which releases the GIL, so that it overlaps with rendering the next episodes; chunks are written to the
         file in the order they were closed (:meth:`_write_chunks`).
         """
@@ -743,13 +746,21 @@ def _groups(episodes: list[Episode], max_steps: int) -> list[list[Episode]]:
 
 # ---------------------------------------------------------------------------------------------- Rerun
 SERIES = (*TERMS, "stability")
-"""Scalar components of an episode's ``scalars`` entity in the .rrd, N instances (UAVs) per step each."""
+"""Scalar series of an episode's ``uavs`` entity in the .rrd, N instances (UAVs) per step each."""
+SERIES_ARCHETYPE = "series"
+"""The custom archetype of those components (float32 columns named ``series:R_obs`` ..): Rerun's own ``Scalars``
+component is float64, and a time-series view reads any numeric column through a component mapping."""
+
+
+def series_component(name: str) -> str:
+    """The .rrd component that holds one series (``R_obs`` -> ``series:R_obs``)."""
+    return f"{SERIES_ARCHETYPE}:{name}"
 
 
 def blueprint(episode: int | None, num_uavs: int = 9):
     """The default Rerun blueprint: the 3D view of one episode beside its reward terms and stability.
 
-    The five series share one entity, ``<episode>/scalars``, one Scalar component each; every time-series view
+    The five series lie on the UAVs' entity, ``<episode>/uavs``, one float32 component each; every time-series view
     maps the SeriesLines visualizer's ``Scalars:scalars`` input to its own component (a component mapping, an
     experimental Rerun feature, rerun-sdk 0.41.x pinned) and names the N lines ``uav i`` in the UAV colours.
     """
@@ -765,9 +776,9 @@ def blueprint(episode: int | None, num_uavs: int = 9):
             series.append(rrb.TimeSeriesView(origin=root, name=name))
             continue
         mapping = VisualizerComponentMapping("Scalars:scalars", ComponentSourceKind.SourceComponent,
-                                             source_component=name)
-        series.append(rrb.TimeSeriesView(origin=f"{root}/scalars", contents="$origin", name=name,
-                                         overrides={f"{root}/scalars": lines.visualizer(mappings=[mapping])}))
+                                             source_component=series_component(name))
+        series.append(rrb.TimeSeriesView(origin=f"{root}/uavs", contents="$origin", name=name,
+                                         overrides={f"{root}/uavs": lines.visualizer(mappings=[mapping])}))
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Spatial3DView(origin=root, name=f"episode {episode}" if episode is not None else "3D"),
                        rrb.Vertical(*series), column_shares=[3, 2]),
@@ -791,10 +802,11 @@ class RrdWriter:
     """Writes episodes to one Rerun recording, one entity subtree per episode (``/episodes/0042/...``).
 
     Bulk data goes through ``send_columns`` on the timelines ``step`` (sequence) and ``time`` (duration, s).
-    Size: every chunk row costs about 28 bytes (row id, two time values, list offsets), so an episode has as
-    few chunks and rows as its content allows: 5 static chunks (trees, targets, trail, UAV colours, formation
-    points) and 3 temporal ones (UAV positions, the leader's transform up to the step it stops, the five scalar
-    series in one entity).
+    Size: every chunk costs its schema and an entry in the file's manifest, and every chunk row about 28 bytes
+    (row id, two time values, list offsets), so an episode has as few chunks and rows as its content allows:
+    3 static chunks (trees, targets, trail) and 2 temporal ones: ``uavs`` (positions per step, the five scalar
+    series from step 1, colours and radii in the first row) and ``formation`` (the leader's transform up to the
+    step it stops, the formation points in the first row).
     """
 
     def __init__(self, path: Path, world: World, first_episode: int | None = 0, recording_id: str | None = None):
@@ -806,7 +818,7 @@ class RrdWriter:
         self.rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._cache: dict = {}
         self._indexes: dict[tuple[int, int], list] = {}
-        self._series = [rr.ComponentDescriptor(name, component_type="rerun.components.Scalar") for name in SERIES]
+        self._series = [rr.ComponentDescriptor(series_component(name), archetype=SERIES_ARCHETYPE) for name in SERIES]
 
     def _index(self, t_first: int, t_last: int) -> list:
         """The ``step`` and ``time`` columns of steps t_first .. t_last (built once per range)."""
@@ -826,22 +838,40 @@ class RrdWriter:
             self.write_episode(ep)
 
     def _constants(self, n: int, offsets: np.ndarray) -> dict:
-        """The static components that every episode of a run shares (colours, radii, the formation points),
-        converted to Arrow once."""
+        """The components that every episode of a run shares (colours, radii, the formation points), converted
+        to Arrow once: archetype batches for the static entities, and for the temporal ones (``uavs``,
+        ``formation``) each component's values as one flat Arrow array, to go in a chunk's first row."""
         key = (n, np.asarray(offsets, np.float32).tobytes())
         if key not in self._cache:
             rr, w = self.rr, self.world
             colors, black = uav_colors(n), np.zeros((1, 3), np.uint8)
+            uavs = rr.Points3D.from_fields(radii=np.full(n, w.uav_radius), colors=colors)
+            formation = rr.Points3D(np.concatenate([np.zeros((1, 3)), offsets]),
+                                    radii=np.r_[0.05, np.full(n, 0.03)], colors=np.concatenate([black, colors]))
             self._cache[key] = {
                 "trees": rr.Cylinders3D.from_fields(lengths=[w.tree_height], radii=[w.tree_radius],
                                                     colors=[115, 77, 38]),
                 "targets": rr.Points3D.from_fields(radii=np.r_[np.full(n, w.reach_radius), 0.06],
                                                    colors=np.concatenate([colors, black])),
                 "trail": rr.LineStrips3D.from_fields(colors=colors, radii=[0.01]),
-                "uavs": rr.Points3D.from_fields(radii=np.full(n, w.uav_radius), colors=colors),
-                "formation": rr.Points3D(np.concatenate([np.zeros((1, 3)), offsets]),
-                                         radii=np.r_[0.05, np.full(n, 0.03)], colors=np.concatenate([black, colors]))}
+                "uavs": [(b.component_descriptor(), b.as_arrow_array()) for b in uavs.as_component_batches()],
+                "formation": [(b.component_descriptor(), b.as_arrow_array())
+                              for b in formation.as_component_batches()]}
         return self._cache[key]
+
+    @staticmethod
+    def _first_row(parts: list, rows: int) -> list[_Column]:
+        """Columns of ``rows`` rows that hold ``parts`` (descriptor, values) in row 0 and nothing (null) after:
+        Rerun shows a component's latest non-null row, so the values hold for the whole episode, in the same
+        chunk as the entity's per-step data (a static chunk of its own costs its schema and manifest entry)."""
+        import pyarrow as pa
+
+        null = pa.array(np.arange(rows) > 0)
+        out = []
+        for descriptor, values in parts:
+            offsets = pa.array(np.r_[0, np.full(rows, len(values))].astype(np.int32))
+            out.append(_Column(descriptor, pa.ListArray.from_arrays(offsets, values, mask=null)))
+        return out
 
     def write_episode(self, ep: Episode) -> None:
         import pyarrow as pa
@@ -856,26 +886,24 @@ class RrdWriter:
         keep = np.unique(np.r_[np.arange(0, s + 1, TRAIL_EVERY), s])  # every few steps and the last
         rec.log(f"{root}/trail", rr.LineStrips3D.from_fields(strips=ep.position[keep].transpose(1, 0, 2)),
                 const["trail"], static=True)
-        rec.log(f"{root}/uavs", const["uavs"], static=True)
-        rec.log(f"{root}/formation", const["formation"], static=True)
-        full = self._index(0, s)
-        sizes = np.full(s + 1, n)
-        rec.send_columns(f"{root}/uavs", indexes=full,
-                         columns=rr.Points3D.columns(positions=ep.position.reshape(-1, 3)).partition(sizes))
         # the leader stops at its target: its rows end at the last step it moved (latest-at shows it there after)
         moved = np.flatnonzero(np.any(ep.leader[1:] != ep.leader[:-1], axis=-1))
         last = int(moved[-1]) + 1 if len(moved) else 0
         rec.send_columns(f"{root}/formation", indexes=self._index(0, last),
-                         columns=rr.Transform3D.columns(translation=ep.leader[: last + 1]))
-        if s == 0:
-            return
-        # values rounded to float16 precision: float64 with zero low mantissa bytes, which the rrd's LZ4 compresses
-        values = np.concatenate([ep.terms[1:], ep.stability[1:, :, None]], axis=-1).astype(np.float16)
-        values = np.ascontiguousarray(values.astype(np.float64).reshape(s * n, len(SERIES)).T)
-        offsets = pa.array(np.arange(0, s * n + 1, n, dtype=np.int32))
-        columns = [_Column(d, pa.ListArray.from_arrays(offsets, pa.array(v)))
-                   for d, v in zip(self._series, values, strict=True)]
-        rec.send_columns(f"{root}/scalars", indexes=self._index(1, s), columns=columns)
+                         columns=[*rr.Transform3D.columns(translation=ep.leader[: last + 1]),
+                                  *self._first_row(const["formation"], last + 1)])
+        columns = [*rr.Points3D.columns(positions=ep.position.reshape(-1, 3)).partition(np.full(s + 1, n)),
+                   *self._first_row(const["uavs"], s + 1)]
+        if s:
+            # the five series, from step 1 (null at step 0: no reward before the first action); values rounded
+            # to float16 precision, stored as float32 (zero low mantissa bits, which the rrd's LZ4 compresses)
+            values = np.concatenate([ep.terms[1:], ep.stability[1:, :, None]], axis=-1).astype(np.float16)
+            values = np.ascontiguousarray(values.astype(np.float32).reshape(s * n, len(SERIES)).T)
+            offsets = pa.array(np.r_[0, np.arange(0, s * n + 1, n)].astype(np.int32))
+            null = pa.array(np.arange(s + 1) == 0)
+            columns += [_Column(d, pa.ListArray.from_arrays(offsets, pa.array(v), mask=null))
+                        for d, v in zip(self._series, values, strict=True)]
+        rec.send_columns(f"{root}/uavs", indexes=self._index(0, s), columns=columns)
 
     def close(self) -> None:
         self.rec.flush()

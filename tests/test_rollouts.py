@@ -10,6 +10,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from mcap.reader import make_reader
 
@@ -23,6 +24,7 @@ from formation.rollouts import (
     _fixed_float,
     read_mcap,
     rrd_entities,
+    series_component,
 )
 from runners import common
 from runners.evaluate import pilots_for, run_logged
@@ -155,16 +157,27 @@ def test_rrd_holds_every_episode(logged):
     found = rrd_entities(out / RRD_NAME)
     for row in rows:
         root = f"/episodes/{row['episode']:04d}"
-        for leaf in ("uavs", "trees", "targets", "trail", "formation", "scalars"):
+        for leaf in ("uavs", "trees", "targets", "trail", "formation"):
             assert f"{root}/{leaf}" in found, f"{root}/{leaf}"
     from rerun.chunk import RrdReader
 
-    steps = {f"/episodes/{r['episode']:04d}/scalars": r["steps"] for r in rows}
+    steps = {f"/episodes/{r['episode']:04d}/uavs": r["steps"] for r in rows}
+    seen = set()
     for chunk in RrdReader(str(out / RRD_NAME)).stream():
-        if str(chunk.entity_path) in steps:  # the five series, N values per step 1 .. S each
+        path = str(chunk.entity_path)
+        if path in steps:  # one chunk: positions at steps 0 .. S, the five series from step 1, colours at step 0
             batch = chunk.to_record_batch()
-            assert set(SERIES) <= set(batch.schema.names) and batch.num_rows == steps[str(chunk.entity_path)]
-            assert all(len(v) == 9 for v in batch.column("stability").to_pylist())
+            assert path not in seen and not chunk.is_static
+            seen.add(path)
+            assert batch.num_rows == steps[path] + 1 and batch.column("step").to_pylist()[0] == 0
+            assert {series_component(name) for name in SERIES} <= set(batch.schema.names)
+            assert batch.schema.field(series_component("R_obs")).type.value_type == pa.float32()
+            stability = batch.column(series_component("stability")).to_pylist()
+            assert stability[0] is None and all(len(v) == 9 for v in stability[1:])
+            colors = batch.column("Points3D:colors").to_pylist()
+            assert len(colors[0]) == 9 and all(c is None for c in colors[1:])
+            assert all(len(p) == 9 for p in batch.column("Points3D:positions").to_pylist())
+    assert seen == set(steps)
 
 
 def test_read_mcap_rebuilds_the_episodes(logged):
