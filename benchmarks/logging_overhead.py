@@ -2,6 +2,7 @@
 
     python benchmarks/logging_overhead.py                  # 1000 episodes, 3 repeats each, in one process
     python benchmarks/logging_overhead.py --episodes 200 --repeats 1
+    python benchmarks/logging_overhead.py --mcap-compression small  # the smaller, slower MCAP chunks
 
 Prints the wall time of each variant (median of the repeats, unlogged and logged runs alternating; a warm-up run
 comes first; the first logged run also imports mcap and rerun, about 0.7 s),
@@ -22,7 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from formation.rollouts import MCAP_NAME, RRD_NAME, RolloutRecorder, RolloutWriter, World  # noqa: E402
+from formation.rollouts import MCAP_NAME, RRD_NAME, ZSTD_SETTINGS, RolloutRecorder, RolloutWriter, World  # noqa: E402
 from runners import common  # noqa: E402
 from runners.evaluate import pilots_for, run_episodes  # noqa: E402
 
@@ -44,6 +45,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--mcap-compression", choices=sorted(ZSTD_SETTINGS), default="fast",
+                        help="zstd setting of the MCAP chunks (eval.mcap_compression)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -60,14 +63,15 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             _Timed.writing = 0.0
             start = time.perf_counter()
-            with RolloutWriter(Path(tmp), World.from_env(cfg.env), {"config": ""}) as writer:
+            with RolloutWriter(Path(tmp), World.from_env(cfg.env), {"config": ""},
+                               mcap_compression=args.mcap_compression) as writer:
                 run_episodes(cfg, factory, _Timed(writer, cfg.eval.seed, cfg.eval.split))
             logged.append(time.perf_counter() - start)
             writing.append(_Timed.writing)
             sizes = {name: (Path(tmp) / name).stat().st_size / 1e6 for name in (MCAP_NAME, RRD_NAME)}
     a, b = statistics.median(plain), statistics.median(logged)
     print(f"episodes {args.episodes}, batch {args.batch_size}, torch threads {torch.get_num_threads()}, "
-          f"repeats {args.repeats}")
+          f"repeats {args.repeats}, MCAP compression {args.mcap_compression}")
     print(f"  without logs  {a:7.2f} s   (runs: {', '.join(f'{t:.2f}' for t in plain)})")
     print(f"  with logs     {b:7.2f} s   (runs: {', '.join(f'{t:.2f}' for t in logged)}; "
           f"writing at batch ends {statistics.median(writing):.2f} s)")

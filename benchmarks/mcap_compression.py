@@ -1,5 +1,6 @@
 """How zstd settings compress a run's MCAP chunks: the chunks of ``rollouts.mcap`` decompressed and compressed
-again with zstd levels 1, 3 and 9 and with the writer's own parameters (``formation.rollouts.ZSTD_PARAMS``).
+again with zstd levels 3 and 9 and with the writer's two settings (``eval.mcap_compression``: ``fast`` is level 1,
+``small``; ``formation.rollouts.ZSTD_SETTINGS``).
 
     python runners/evaluate.py controller=apf eval.episodes=300 hydra.run.dir=/tmp/apf300
     python benchmarks/mcap_compression.py /tmp/apf300
@@ -21,7 +22,7 @@ from mcap.stream_reader import StreamReader
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from formation.rollouts import MCAP_NAME, ZSTD_PARAMS  # noqa: E402
+from formation.rollouts import MCAP_NAME, ZSTD_SETTINGS, zstd_compressor  # noqa: E402
 
 
 def chunks(path: Path) -> list[bytes]:
@@ -46,13 +47,12 @@ def main() -> None:
         sys.exit(f"{path}: no such file")
     raw = chunks(path)
     print(f"{path}: {len(raw)} chunks, {sum(map(len, raw)) / 1e6:.1f} MB uncompressed")
-    settings = {f"level {k}": zstandard.ZstdCompressor(level=k) for k in (1, 3, 9)}
-    settings["ZSTD_PARAMS"] = zstandard.ZstdCompressor(
-        compression_params=zstandard.ZstdCompressionParameters(**ZSTD_PARAMS))
+    settings = {f"{name} ({'level 1' if name == 'fast' else 'lazy2'})": zstd_compressor(name) for name in ZSTD_SETTINGS}
+    settings.update({f"level {k}": zstandard.ZstdCompressor(level=k) for k in (3, 9)})
     for name, compressor in settings.items():
         start = time.perf_counter()
         size = sum(len(compressor.compress(r)) for r in raw)
-        print(f"  {name:<12} {size / 1e6:7.2f} MB  {time.perf_counter() - start:6.2f} s")
+        print(f"  {name:<16} {size / 1e6:7.2f} MB  {time.perf_counter() - start:6.2f} s")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ APF_OUTPUTS = ("scale", "clip")
 APF_GOALS = ("target", "geodesic")
 GEODESIC_MAPS = ("forest", "sensed", "own")
 SPLITS = ("train", "eval")
+MCAP_COMPRESSIONS = ("fast", "small")
 TEAMMATE_CRASHES = ("terminal", "cutoff")
 
 
@@ -211,6 +212,9 @@ class EvalConfig:
     """Show a progress bar."""
     rollouts: bool = True
     """Write every episode to ``rollouts.mcap`` and ``rollouts.rrd`` in the run dir (docs/rollout-format.md)."""
+    mcap_compression: str = "fast"
+    """zstd of the MCAP chunks: ``fast`` (level 1) or ``small`` (about 15% smaller MCAP, several times the
+    compression time; :data:`formation.rollouts.ZSTD_SETTINGS`)."""
 
 
 @dataclass
@@ -548,6 +552,7 @@ def validate_eval(ev: EvalConfig, prefix: str = "eval") -> None:
     if not 0 <= ev.seed < 2**32:  # rng hashes the seed's low 32 bits: larger seeds would repeat smaller ones
         raise ConfigError(f"{prefix}.seed", f"must be in [0, 2**32), got {ev.seed}")
     _choice(f"{prefix}.split", ev.split, SPLITS)
+    _choice(f"{prefix}.mcap_compression", ev.mcap_compression, MCAP_COMPRESSIONS)
 
 
 def validate_sim(sim: SimConfig, prefix: str = "sim") -> None:

@@ -399,11 +399,23 @@ SCENE_SCHEMA = _schema("foxglove.SceneUpdate", {
         "models": _arr({"type": "object"})}})})
 
 
-ZSTD_PARAMS = {"strategy": 5, "window_log": 22, "hash_log": 17, "chain_log": 16, "search_log": 1, "min_match": 4}
-"""zstd parameters of the MCAP chunks: the lazy2 strategy (5) with a short search. On these fixed-width messages
-the chunks come out about 17% smaller than at level 1 and 23% smaller than at the default level 3, and take about
-6x level 1's time, in a worker thread (``python benchmarks/mcap_compression.py RUN_DIR`` compares them). The window
-(4 MiB) holds a whole chunk."""
+ZSTD_SETTINGS = {
+    "fast": {"level": 1},
+    "small": {"strategy": 5, "window_log": 22, "hash_log": 17, "chain_log": 16, "search_log": 1, "min_match": 4}}
+"""zstd settings of the MCAP chunks, by ``eval.mcap_compression``: ``fast`` is level 1, which on these fixed-width
+messages compresses better than the default level 3, and faster; ``small`` is the lazy2 strategy (5) with a short
+search, whose chunks come out about 17% smaller than level 1's at about 5x its time (in the writer's worker
+thread; ``python benchmarks/mcap_compression.py RUN_DIR`` compares them). Its window (4 MiB) holds a whole chunk."""
+
+
+def zstd_compressor(setting: str):
+    """The zstd compressor of one of :data:`ZSTD_SETTINGS`."""
+    if setting not in ZSTD_SETTINGS:
+        raise ValueError(f"unknown MCAP compression {setting!r}; choose one of {', '.join(ZSTD_SETTINGS)}")
+    params = ZSTD_SETTINGS[setting]
+    if set(params) == {"level"}:
+        return zstandard.ZstdCompressor(level=params["level"])
+    return zstandard.ZstdCompressor(compression_params=zstandard.ZstdCompressionParameters(**params))
 CHUNK_BYTES = 4 << 20
 """Uncompressed size of an MCAP chunk, bytes, reached at an episode's end (larger chunks compress a little
 better)."""
@@ -472,7 +484,7 @@ class McapWriter:
     them by log time.
     """
 
-    def __init__(self, path: Path, world: World, metadata: dict[str, str] | None = None):
+    def __init__(self, path: Path, world: World, metadata: dict[str, str] | None = None, compression: str = "fast"):
         from mcap.well_known import MessageEncoding, SchemaEncoding
         from mcap.writer import CompressionType, Writer
 
@@ -493,7 +505,7 @@ class McapWriter:
         self._streams = {"/uav/state": _Stream(), "/scene": _Stream(), "/episode/start": _Stream()}
         self._stream_of = {"/uav/state": "/uav/state", "/scene": "/scene", "/episode/start": "/episode/start",
                            "/episode/end": "/episode/start"}
-        self._zstd = zstandard.ZstdCompressor(compression_params=zstandard.ZstdCompressionParameters(**ZSTD_PARAMS))
+        self._zstd = zstd_compressor(compression)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunks")
         self._closed: list = []
         self._clock = 0
@@ -524,8 +536,8 @@ class McapWriter:
     def _flush(self, name: str, at_least: int = 0) -> None:
         """Close a stream's pending records into one chunk, if they hold at least ``at_least`` bytes.
 
-        The records and their message indexes were built as numpy bytes. The chunk is compressed (zstd with
-        :data:`ZSTD_PARAMS`) and checksummed in a worker thread,
+        The records and their message indexes were built as numpy bytes. The chunk is compressed (zstd, one of
+        :data:`ZSTD_SETTINGS`) and checksummed in a worker thread,
         which releases the GIL, so that it overlaps with rendering the next episodes; chunks are written to the
         file in the order they were closed (:meth:`_write_chunks`).
         """
@@ -920,17 +932,18 @@ class RolloutWriter:
         metadata: the MCAP ``run`` metadata (see :func:`run_metadata`).
         mcap, rrd: which files to write.
         first_episode: episode the .rrd's default blueprint shows.
+        mcap_compression: the MCAP chunks' zstd setting, a key of :data:`ZSTD_SETTINGS`.
     """
 
     def __init__(self, out_dir: Path, world: World, metadata: dict[str, str] | None = None, mcap: bool = True,
-                 rrd: bool = True, first_episode: int = 0):
+                 rrd: bool = True, first_episode: int = 0, mcap_compression: str = "fast"):
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         self.final = {}
         self.writers: list = []
         if mcap:
             self.final["mcap"] = out_dir / MCAP_NAME
-            self.writers.append(McapWriter(self._part(self.final["mcap"]), world, metadata))
+            self.writers.append(McapWriter(self._part(self.final["mcap"]), world, metadata, mcap_compression))
         if rrd:
             self.final["rrd"] = out_dir / RRD_NAME
             self.writers.append(RrdWriter(self._part(self.final["rrd"]), world, first_episode))

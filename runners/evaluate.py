@@ -140,7 +140,7 @@ def run_logged(cfg: Config, factory: PilotsFactory, out_dir: Path | None, config
     if not cfg.eval.rollouts or out_dir is None:
         return run_episodes(cfg, factory)
     meta = run_metadata(config_yaml, common.git_commit())
-    with RolloutWriter(out_dir, World.from_env(cfg.env), meta) as writer:
+    with RolloutWriter(out_dir, World.from_env(cfg.env), meta, mcap_compression=cfg.eval.mcap_compression) as writer:
         return run_episodes(cfg, factory, RolloutRecorder(writer, cfg.eval.seed, cfg.eval.split))
 
 

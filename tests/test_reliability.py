@@ -326,6 +326,7 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["ppo.residual=pid"], "ppo.residual=pid: unknown value 'pid'; choose one of none, apf"),
     (["apf.goal=straight"], "apf.goal=straight: unknown value 'straight'; choose one of target, geodesic"),
     (["apf.geodesic_map=all"], "apf.geodesic_map=all: unknown value 'all'; choose one of forest, sensed, own"),
+    (["eval.mcap_compression=max"], "eval.mcap_compression=max: unknown value 'max'; choose one of fast, small"),
     (["apf@expert=geodesic", "expert.geodesic_cell=0.5"], "expert.geodesic_cell=0.5: must be in (0, 0.25] m"),
     (["ppo.observe_base=true"], "observes the base a residual policy flies on: it needs ppo.residual=apf"),
     (["ppo.observe_escape=true", "apf=no_escape"], "ppo.observe_escape=true: observes the APF's escape state, which "

@@ -180,6 +180,14 @@ def test_rrd_holds_every_episode(logged):
     assert seen == set(steps)
 
 
+def test_small_mcap_compression_keeps_every_message_in_fewer_bytes(logged, tmp_path):
+    out, _ = logged
+    cfg = tiny_cfg("eval.mcap_compression=small")
+    run_logged(cfg, pilots_for(cfg, "apf"), tmp_path, "eval:\n  episodes: 4\n")
+    assert messages(tmp_path / MCAP_NAME) == messages(out / MCAP_NAME)
+    assert (tmp_path / MCAP_NAME).stat().st_size < (out / MCAP_NAME).stat().st_size
+
+
 def test_read_mcap_rebuilds_the_episodes(logged):
     out, rows = logged
     world, episodes = read_mcap(out / MCAP_NAME)

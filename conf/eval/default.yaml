@@ -15,3 +15,5 @@ batch_size: 1000
 progress: true
 # write every episode to rollouts.mcap and rollouts.rrd in the run dir, bool (ours; docs/rollout-format.md)
 rollouts: true
+# zstd of the MCAP chunks: fast (level 1) | small (about 15% smaller MCAP, several times the compression time) (ours)
+mcap_compression: fast
