@@ -47,12 +47,13 @@ def main() -> None:
         sys.exit(f"{path}: no such file")
     raw = chunks(path)
     print(f"{path}: {len(raw)} chunks, {sum(map(len, raw)) / 1e6:.1f} MB uncompressed")
-    settings = {f"{name} ({'level 1' if name == 'fast' else 'lazy2'})": zstd_compressor(name) for name in ZSTD_SETTINGS}
+    settings = {f"{name} ({'level' if 'level' in p else 'strategy'} {p.get('level', p.get('strategy'))})":
+                zstd_compressor(name) for name, p in ZSTD_SETTINGS.items()}
     settings.update({f"level {k}": zstandard.ZstdCompressor(level=k) for k in (3, 9)})
     for name, compressor in settings.items():
         start = time.perf_counter()
         size = sum(len(compressor.compress(r)) for r in raw)
-        print(f"  {name:<16} {size / 1e6:7.2f} MB  {time.perf_counter() - start:6.2f} s")
+        print(f"  {name:<24} {size / 1e6:7.2f} MB  {time.perf_counter() - start:6.2f} s")
 
 
 if __name__ == "__main__":

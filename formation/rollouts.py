@@ -402,10 +402,11 @@ SCENE_SCHEMA = _schema("foxglove.SceneUpdate", {
 ZSTD_SETTINGS = {
     "fast": {"level": 1},
     "small": {"strategy": 5, "window_log": 22, "hash_log": 17, "chain_log": 16, "search_log": 1, "min_match": 4}}
-"""zstd settings of the MCAP chunks, by ``eval.mcap_compression``: ``fast`` is level 1, which on these fixed-width
-messages compresses better than the default level 3, and faster; ``small`` is the lazy2 strategy (5) with a short
-search, whose chunks come out about 17% smaller than level 1's at about 5x its time (in the writer's worker
-thread; ``python benchmarks/mcap_compression.py RUN_DIR`` compares them). Its window (4 MiB) holds a whole chunk."""
+"""zstd settings of the MCAP chunks, by ``eval.mcap_compression`` (keys: :data:`formation.config.MCAP_COMPRESSIONS`):
+``fast`` is level 1, which on these fixed-width messages compresses better than the default level 3; ``small`` is the
+lazy2 strategy (5) with a short search, whose chunks come out about 17% smaller than level 1's at 4-5x its time (in
+the writer's worker thread; ``python benchmarks/mcap_compression.py RUN_DIR`` compares them). Its window (4 MiB)
+holds a whole chunk."""
 
 
 def zstd_compressor(setting: str):
@@ -814,8 +815,8 @@ class RrdWriter:
     """Writes episodes to one Rerun recording, one entity subtree per episode (``/episodes/0042/...``).
 
     Bulk data goes through ``send_columns`` on the timelines ``step`` (sequence) and ``time`` (duration, s).
-    Size: every chunk costs its schema and an entry in the file's manifest, and every chunk row about 28 bytes
-    (row id, two time values, list offsets), so an episode has as few chunks and rows as its content allows:
+    Size: every chunk costs its schema and an entry in the file's manifest, and every chunk row its row id,
+    two time values and list offsets, so an episode has as few chunks and rows as its content allows:
     3 static chunks (trees, targets, trail) and 2 temporal ones: ``uavs`` (positions per step, the five scalar
     series from step 1, colours and radii in the first row) and ``formation`` (the leader's transform up to the
     step it stops, the formation points in the first row).
@@ -872,18 +873,20 @@ class RrdWriter:
         return self._cache[key]
 
     @staticmethod
-    def _first_row(parts: list, rows: int) -> list[_Column]:
-        """Columns of ``rows`` rows that hold ``parts`` (descriptor, values) in row 0 and nothing (null) after:
-        Rerun shows a component's latest non-null row, so the values hold for the whole episode, in the same
-        chunk as the entity's per-step data (a static chunk of its own costs its schema and manifest entry)."""
+    def _rows(descriptor, values, sizes: np.ndarray, null: np.ndarray) -> _Column:
+        """A list column of len(sizes) rows: row r holds the next sizes[r] of ``values``, or is null where ``null``
+        (no data at that row: Rerun shows a component's latest non-null row)."""
         import pyarrow as pa
 
-        null = pa.array(np.arange(rows) > 0)
-        out = []
-        for descriptor, values in parts:
-            offsets = pa.array(np.r_[0, np.full(rows, len(values))].astype(np.int32))
-            out.append(_Column(descriptor, pa.ListArray.from_arrays(offsets, values, mask=null)))
-        return out
+        offsets = pa.array(np.r_[0, np.cumsum(sizes)].astype(np.int32))
+        return _Column(descriptor, pa.ListArray.from_arrays(offsets, values, mask=pa.array(null)))
+
+    def _first_row(self, parts: list, rows: int) -> list[_Column]:
+        """Columns of ``rows`` rows that hold ``parts`` (descriptor, values) in row 0 and null after, so the values
+        hold for the whole episode, in the same chunk as the entity's per-step data (a static chunk of its own
+        costs its schema and manifest entry)."""
+        later = np.arange(rows) > 0
+        return [self._rows(descriptor, values, np.where(later, 0, len(values)), later) for descriptor, values in parts]
 
     def write_episode(self, ep: Episode) -> None:
         import pyarrow as pa
@@ -911,9 +914,8 @@ class RrdWriter:
             # to float16 precision, stored as float32 (zero low mantissa bits, which the rrd's LZ4 compresses)
             values = np.concatenate([ep.terms[1:], ep.stability[1:, :, None]], axis=-1).astype(np.float16)
             values = np.ascontiguousarray(values.astype(np.float32).reshape(s * n, len(SERIES)).T)
-            offsets = pa.array(np.r_[0, np.arange(0, s * n + 1, n)].astype(np.int32))
-            null = pa.array(np.arange(s + 1) == 0)
-            columns += [_Column(d, pa.ListArray.from_arrays(offsets, pa.array(v), mask=null))
+            first = np.arange(s + 1) == 0
+            columns += [self._rows(d, pa.array(v), np.where(first, 0, n), first)
                         for d, v in zip(self._series, values, strict=True)]
         rec.send_columns(f"{root}/uavs", indexes=self._index(0, s), columns=columns)
 

@@ -14,6 +14,7 @@ import pyarrow as pa
 import pytest
 from mcap.reader import make_reader
 
+from formation.config import MCAP_COMPRESSIONS
 from formation.kernels import CAUSES
 from formation.rollouts import (
     MCAP_NAME,
@@ -21,6 +22,7 @@ from formation.rollouts import (
     RRD_NAME,
     SERIES,
     TOPICS,
+    ZSTD_SETTINGS,
     _fixed_float,
     read_mcap,
     rrd_entities,
@@ -181,6 +183,7 @@ def test_rrd_holds_every_episode(logged):
 
 
 def test_small_mcap_compression_keeps_every_message_in_fewer_bytes(logged, tmp_path):
+    assert tuple(ZSTD_SETTINGS) == MCAP_COMPRESSIONS  # what eval.mcap_compression accepts is what the writer has
     out, _ = logged
     cfg = tiny_cfg("eval.mcap_compression=small")
     run_logged(cfg, pilots_for(cfg, "apf"), tmp_path, "eval:\n  episodes: 4\n")
