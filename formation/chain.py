@@ -43,7 +43,15 @@ from formation.geodesic import Route, route_grid
 from formation.imitation import Anchor, apf_sequences, imitate
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
-from formation.policies import FrozenPolicies, PolicyError, load_policy, policy_from_actor, save_policy
+from formation.policies import (
+    FrozenPolicies,
+    PolicyError,
+    load_actor_from_policy,
+    load_policy,
+    policy_from_actor,
+    policy_obs_dim,
+    save_policy,
+)
 from formation.rollouts import TrainingRecorder, World, run_metadata
 from formation.sim import ForestSim
 
@@ -309,6 +317,7 @@ class ChainTrainer:
 
     # ------------------------------------------------------------------ running
     def run(self) -> None:
+        self.init_policies()  # a bad chain.init_run stops here, before any work
         self.policy_dir.mkdir(parents=True, exist_ok=True)
         state = self.state()
         if not (self.run_dir / STATE_FILE).exists():  # from the first moment on, the dir holds a (resumable) run
@@ -397,9 +406,12 @@ class ChainTrainer:
         if checkpoint is None and previous is None and self.residual:
             zero_last_layer(runner.alg.actor)
         warmup_until = 0
-        if previous is None and self.cfg.chain.imitation_steps > 0:  # a UAV's first stage, or the shared policy's
-            if checkpoint is None:
-                self._imitate(runner, stage)
+        if previous is None and (self.cfg.chain.imitation_steps > 0 or self.cfg.chain.init_run):
+            if checkpoint is None:  # a UAV's first stage, or the shared policy's
+                if self.cfg.chain.init_run:
+                    self._start_from_run(runner, learners[0])
+                else:
+                    self._imitate(runner, stage)
             warmup_until = self.cfg.chain.critic_warmup
             if done_before < warmup_until and self.iterations > 0:
                 self._start_critic_warmup(runner)
@@ -519,6 +531,45 @@ class ChainTrainer:
         if self.progress:
             tqdm.write(f"{stage.name}: fitted to {fitted['samples']:,} samples (APF demonstrations, "
                        f"{chain.imitation_rounds} DAgger rounds), mse {fitted['mse']:.5f} (m/s)^2")
+
+    def init_policies(self) -> dict[int, dict]:
+        """``chain.init_run``'s policy for every UAV that starts from it (none where it is off), read and checked
+        against this run's task and options: :class:`PolicyError` names what does not fit."""
+        init = self.cfg.chain.init_run
+        if not init:
+            return {}
+        policy_dir = Path(init) / "policies"
+        if not policy_dir.is_dir():
+            raise RunError(f"chain.init_run: {init} is not a run dir with policies/ (a finished run of runners/run.py)")
+        uavs = sorted({s.uav for s in self.stages if s.uav >= 0}) if self.cfg.chain.mode == "chain" else [0]
+        out = {}
+        for u in uavs:
+            path = policy_dir / f"uav{u}.pt"
+            policy = load_policy(path, self.obs_dim, num_uavs=self.cfg.env.num_uavs)
+            for key in ("base", "observe_base", "observe_escape", "observe_route", "residual_from_step"):
+                if policy.get(key) != self.policy_extras.get(key):
+                    raise PolicyError(f"chain.init_run: {path} records {key}={policy.get(key)!r}, this run "
+                                      f"{self.policy_extras.get(key)!r}: set the ppo options of the run that made it")
+            ppo = self.cfg.ppo
+            if ("gru" in policy) != (ppo.rnn_hidden_dim > 0):
+                raise PolicyError(f"chain.init_run: {path} {'has' if 'gru' in policy else 'has no'} GRU memory, this "
+                                  f"run's actor {'has' if ppo.rnn_hidden_dim else 'has none'}: set ppo.rnn_hidden_dim "
+                                  "as the run that made it")
+            sizes = [ppo.rnn_hidden_dim or policy_obs_dim(policy), *ppo.hidden_dims, 3]
+            wanted = [(o, i) for i, o in zip(sizes[:-1], sizes[1:], strict=True)]
+            theirs = [tuple(w.shape) for w in policy["weights"]]
+            if theirs != wanted or ("gru" in policy and policy["gru"]["weight_hh"].shape[1] != ppo.rnn_hidden_dim):
+                raise PolicyError(f"chain.init_run: {path} has layers {theirs}, this run's actor {wanted}: set "
+                                  "ppo.hidden_dims and ppo.rnn_hidden_dim as the run that made it")
+            out[u] = policy
+        return out
+
+    def _start_from_run(self, runner: StageRunner, uav: int) -> None:
+        """Start the fresh actor from ``chain.init_run``'s policy for ``uav`` (:func:`load_actor_from_policy`)."""
+        source = f"chain.init_run: {Path(self.cfg.chain.init_run) / 'policies' / f'uav{uav}.pt'}"
+        load_actor_from_policy(runner.alg.actor, self.init_policies()[uav], source)
+        if self.progress:
+            tqdm.write(f"{source}: the actor starts from it")
 
     @staticmethod
     def _start_critic_warmup(runner: StageRunner) -> None:

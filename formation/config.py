@@ -376,6 +376,13 @@ class ChainConfig:
     every training episode fresh). The APF flies ``hard_screen`` training episodes first to find them."""
     hard_screen: int = 4000
     """Training episodes the APF flies, once per run, to find its failures for ``hard_fraction`` (ours)."""
+    init_run: str | None = None
+    """A finished run dir whose policy files start the actors (ours; None = off): each UAV's first stage starts
+    from that run's ``policies/uav<i>.pt`` (``simultaneous_shared``: from ``uav<first learner>.pt``), its layers,
+    memory and observation statistics; the exploration std starts at ``ppo.init_std`` and the critic afresh (with
+    ``critic_warmup`` iterations in which only the critic learns). A policy file keeps the normaliser's
+    statistics but not how many samples made them, so it needs ``ppo.freeze_normalizer=true`` where the actor
+    normalises; it replaces the imitation (``imitation_steps`` must be 0)."""
     continue_episodes: bool = False
     """Each stage's envs go on with the episodes the previous stage's left in flight (its simulator and pilots),
     so a stage samples every phase of an episode (ours; false = the paper's setting as we read it: every stage
@@ -674,9 +681,20 @@ def validate(cfg: Config) -> None:
         if cfg.chain.mode == "simultaneous_independent" and cfg.chain.imitation_steps > 0:
             raise ConfigError("chain.imitation_steps", "is not supported with chain.mode=simultaneous_independent "
                               "(chain and simultaneous_shared fit their fresh actors): set it to 0")
-        if cfg.ppo.freeze_normalizer and not (cfg.ppo.obs_normalization and cfg.chain.imitation_steps > 0):
-            raise ConfigError("ppo.freeze_normalizer", "keeps the observation statistics of the APF imitation fit: "
-                              "needs ppo.obs_normalization=true and chain.imitation_steps > 0")
+        started = cfg.chain.imitation_steps > 0 or bool(cfg.chain.init_run)
+        if cfg.ppo.freeze_normalizer and not (cfg.ppo.obs_normalization and started):
+            raise ConfigError("ppo.freeze_normalizer", "keeps the observation statistics of the APF imitation fit "
+                              "or of chain.init_run's policies: needs ppo.obs_normalization=true and "
+                              "chain.imitation_steps > 0 or chain.init_run")
+        if cfg.chain.init_run:
+            if cfg.chain.imitation_steps > 0:
+                raise ConfigError("chain.init_run", "starts the actors from a finished run's policies, which replaces "
+                                  "the imitation fit: set chain.imitation_steps=0")
+            if cfg.chain.mode == "simultaneous_independent":
+                raise ConfigError("chain.init_run", "is not supported with chain.mode=simultaneous_independent")
+            if cfg.ppo.obs_normalization and not cfg.ppo.freeze_normalizer:
+                raise ConfigError("chain.init_run", "a policy file keeps its observation statistics but not how many "
+                                  "samples made them: set ppo.freeze_normalizer=true (or ppo.obs_normalization=false)")
         if cfg.chain.imitation_rounds > 0 and cfg.chain.imitation_steps == 0:
             raise ConfigError("chain.imitation_rounds", "continues the APF imitation fit: needs chain.imitation_steps "
                               "> 0")

@@ -66,6 +66,49 @@ def policy_from_state(state: dict[str, torch.Tensor], activation: str, obs_eps: 
     return policy | {"gru": gru} if gru else policy
 
 
+def load_actor_from_policy(actor: torch.nn.Module, policy: dict, source: str = "the policy") -> None:
+    """Set an rsl-rl actor's layers, GRU memory and observation normaliser to a policy file's (the inverse of
+    :func:`policy_from_actor`; ``chain.init_run``). The exploration std and the normaliser's sample count keep
+    the actor's own values. Raises :class:`PolicyError` where the shapes differ (another ``ppo.hidden_dims``,
+    ``ppo.rnn_hidden_dim`` or observation)."""
+    state = actor.state_dict()
+    layer_ids = sorted({int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k))})
+    ours = [tuple(state[f"mlp.{i}.weight"].shape) for i in layer_ids]
+    theirs = [tuple(w.shape) for w in policy["weights"]]
+    distribution = getattr(actor, "distribution", None)
+    if isinstance(distribution, HeteroscedasticGaussianDistribution):
+        raise PolicyError("a policy file holds no per-state std: start ppo.std=state from scratch")
+    has_gru, wants_gru = "gru" in policy, "rnn.rnn.weight_ih_l0" in state
+    if has_gru != wants_gru:
+        raise PolicyError(f"{source} {'has' if has_gru else 'has no'} GRU memory, this run's actor "
+                          f"{'has' if wants_gru else 'has none'}: set ppo.rnn_hidden_dim as the run that made it")
+    if ours != theirs:
+        raise PolicyError(f"{source} has layers {theirs}, this run's actor {ours}: set ppo.hidden_dims and "
+                          "ppo.rnn_hidden_dim as the run that made it")
+    new = dict(state)
+    for i, w, b in zip(layer_ids, policy["weights"], policy["biases"], strict=True):
+        new[f"mlp.{i}.weight"], new[f"mlp.{i}.bias"] = w, b
+    if has_gru:
+        for k, v in policy["gru"].items():
+            if tuple(state[f"rnn.rnn.{k}_l0"].shape) != tuple(v.shape):
+                raise PolicyError(f"{source} has a GRU {k} of shape {tuple(v.shape)}, this run's actor "
+                                  f"{tuple(state[f'rnn.rnn.{k}_l0'].shape)}: set ppo.rnn_hidden_dim as the run that "
+                                  "made it")
+            new[f"rnn.rnn.{k}_l0"] = v
+    if "obs_normalizer._mean" in state:
+        shape = state["obs_normalizer._mean"].shape
+        new["obs_normalizer._mean"] = policy["obs_mean"].reshape(shape)
+        new["obs_normalizer._std"] = policy["obs_std"].reshape(shape)
+        new["obs_normalizer._var"] = policy["obs_std"].reshape(shape).square()
+        if policy["obs_eps"] and abs(policy["obs_eps"] - actor.obs_normalizer.eps) > 1e-12:
+            raise PolicyError(f"{source} normalises with eps {policy['obs_eps']}, this run's actor with "
+                              f"{actor.obs_normalizer.eps}")
+    elif not (torch.all(policy["obs_mean"] == 0) and torch.all(policy["obs_std"] == 1)):
+        raise PolicyError(f"{source} normalises its observations, this run's actor does not: set "
+                          "ppo.obs_normalization=true")
+    actor.load_state_dict({k: v.to(state[k].device, state[k].dtype) for k, v in new.items()})
+
+
 def policy_obs_dim(policy: dict) -> int:
     """Observation size a policy expects."""
     return (policy["gru"]["weight_ih"] if "gru" in policy else policy["weights"][0]).shape[1]

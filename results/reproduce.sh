@@ -102,6 +102,8 @@ declare -A ARM=(
   [ours_shared_dagger_own_gru_rounds6_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=6 apf@expert=own ppo.rnn_hidden_dim=64 chain.steps_per_stage=0"
   [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
+  # chain.init_run=@ARM: the policies of ARM's job of the same training seed (its committed copy under $OUT)
+  [ours_shared_dagger_own_gru_rounds6_gentle]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64 chain.init_run=@ours_shared_dagger_own_gru_rounds6_no_ppo chain.critic_warmup=10 ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
@@ -130,7 +132,7 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_escape_frozen_norm_gentle_lr_sparse ours_shared_dagger_route_select ours_shared_dagger_route
        ours_shared_dagger_route_gentle ours_shared_dagger_route_no_ppo ours_shared_dagger_sensed_route_no_ppo
        ours_shared_dagger_own_route_no_ppo ours_shared_dagger_own_gru_no_ppo
-       ours_shared_dagger_own_gru_rounds6_no_ppo"
+       ours_shared_dagger_own_gru_rounds6_no_ppo ours_shared_dagger_own_gru_rounds6_gentle"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
@@ -150,8 +152,15 @@ for arm in $ARMS; do
   for seed in $SEEDS; do
     dir="$RUNS/$arm/seed$seed"
     dst="$OUT/$arm"; [[ "$seed" == 0 ]] || dst="$OUT/$arm/seed$seed"
+    overrides=${ARM[$arm]}
+    if [[ "$overrides" =~ chain.init_run=@([a-z0-9_]+) ]]; then   # the start's job of this seed must be done
+      from="$OUT/${BASH_REMATCH[1]}"; [[ "$seed" == 0 ]] || from="$from/seed$seed"
+      [[ -d "$from/policies" ]] || { echo "error: $arm seed $seed starts from $from, which has no policies/:" \
+                                          "run ${BASH_REMATCH[1]} seed $seed first" >&2; exit 2; }
+      overrides=${overrides/@${BASH_REMATCH[1]}/$from}
+    fi
     # shellcheck disable=SC2206
-    args=(${ARM[$arm]} seed="$seed" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" "${EXTRA[@]}")
+    args=($overrides seed="$seed" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" "${EXTRA[@]}")
     [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *imitation* ]] && args+=(chain.imitation_steps=640)
     [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *select_every* ]] && args+=(chain.stage_eval_episodes=4)  # selection scores
     [[ -n "${SMOKE:-}" && "${ARM[$arm]}" == *steps_per_stage=0* ]] && args+=(chain.steps_per_stage=0)  # no PPO

@@ -106,6 +106,16 @@ def final_evaluation(cfg: TrainConfig, run_dir: Path, policies: dict[int, dict])
     return results
 
 
+def check_init_run(cfg: TrainConfig) -> None:
+    """``chain.init_run``'s policy files exist and fit this run's task and options (before Hydra starts)."""
+    if not cfg.chain.init_run:
+        return
+    try:
+        ChainTrainer(cfg, Path(cfg.chain.init_run), progress=False).init_policies()
+    except (RunError, PolicyError) as err:
+        raise ConfigError("chain.init_run", str(err).removeprefix("chain.init_run: ")) from err
+
+
 def task(dcfg: DictConfig) -> None:
     try:
         cfg: TrainConfig = common.check_config(dcfg)
@@ -126,4 +136,4 @@ def task(dcfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    common.main("run", task)
+    common.main("run", task, check_init_run)

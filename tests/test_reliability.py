@@ -28,8 +28,11 @@ from formation.evaluate import run_episodes
 from formation.policies import PolicyError, load_policy, save_policy
 from runners import common
 from runners.evaluate import precheck_run
+from runners.run import check_init_run
 
 ROOT = Path(__file__).resolve().parent.parent
+GRU_RUN = ROOT / "results" / "ours_shared_dagger_own_gru_rounds6_no_ppo"
+"""A committed run (one shared GRU policy): what ``chain.init_run`` starts from."""
 TINY = ["env.num_uavs=3", "chain.order=[1,0]", "chain.rounds=1", "chain.steps_per_stage=1024", "ppo.num_envs=32",
         "ppo.num_steps_per_env=8", "ppo.save_interval=1", "chain.stage_eval_episodes=4", "eval.episodes=6",
         "eval.batch_size=6", "env.max_steps=60", "eval.progress=false", "sim.compile=off", "sim.threads=1"]
@@ -300,7 +303,7 @@ def test_a_policy_file_that_would_run_code_is_refused_without_running_it(tmp_pat
 def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     """The runners' pre-flight check (what they run before Hydra starts): exit 2, one line naming the problem."""
     with pytest.raises(SystemExit) as info:
-        common.precheck(config, args, precheck_run if config == "evaluate" else None)
+        common.precheck(config, args, precheck_run if config == "evaluate" else check_init_run)
     one_line_exit_2(info.value.code, capsys.readouterr().err, needle)
 
 
@@ -326,6 +329,13 @@ def precheck_fails(config: str, args: list[str], needle: str, capsys) -> None:
     (["ppo.residual=pid"], "ppo.residual=pid: unknown value 'pid'; choose one of none, apf"),
     (["apf.goal=straight"], "apf.goal=straight: unknown value 'straight'; choose one of target, geodesic"),
     (["apf.geodesic_map=all"], "apf.geodesic_map=all: unknown value 'all'; choose one of forest, sensed, own"),
+    (["chain.init_run=/nonexistent"], "chain.init_run=/nonexistent: /nonexistent is not a run dir with policies/"),
+    (["experiment=ours_imitation", "chain.init_run=/nonexistent"],
+     "chain.init_run=/nonexistent: starts the actors from a finished run's policies, which replaces the imitation"),
+    (["experiment=ours", f"chain.init_run={GRU_RUN}"],
+     f"chain.init_run={GRU_RUN}: a policy file keeps its observation statistics but not how many samples made them"),
+    (["experiment=ours", "ppo.freeze_normalizer=true", f"chain.init_run={GRU_RUN}"],
+     f"chain.init_run={GRU_RUN}: {GRU_RUN}/policies/uav0.pt has GRU memory, this run's actor has none"),
     (["eval.mcap_compression=max"], "eval.mcap_compression=max: unknown value 'max'; choose one of fast, small"),
     (["apf@expert=geodesic", "expert.geodesic_cell=0.5"], "expert.geodesic_cell=0.5: must be in (0, 0.25] m"),
     (["ppo.observe_base=true"], "observes the base a residual policy flies on: it needs ppo.residual=apf"),

@@ -1279,3 +1279,84 @@ def test_continued_episodes_carry_the_simulator_and_its_episodes_into_the_next_s
         assert second is first and (start2 > 0).any() and (start2 < cfg.env.max_steps).all()
     else:
         assert second is not first and (start2 == 0).all()
+
+
+def _init_cfg(mode: str, memory: int, steps: int = 256) -> TrainConfig:
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, steps, 0
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env, cfg.ppo.rnn_hidden_dim = 16, 8, memory
+    cfg.ppo.obs_normalization = True
+    return cfg
+
+
+@pytest.mark.parametrize(("mode", "memory"), [("chain", 0), ("simultaneous_shared", 8)])
+def test_init_run_starts_each_actor_from_a_finished_runs_policy(tmp_path, mode, memory):
+    """``chain.init_run``: a first stage whose PPO trains only the critic (``critic_warmup`` over every iteration)
+    ends with the policies of the run it started from, each UAV its own in a chain, GRU and normaliser included; a
+    run that trains the actor moves away from them."""
+    from formation.chain import ChainTrainer
+
+    source = _init_cfg(mode, memory, steps=0)
+    source.chain.imitation_steps, source.chain.imitation_epochs = 160, 2
+    ChainTrainer(source, tmp_path / "source", progress=False).run()
+    started = {}
+    for warmup in (1000, 0):
+        cfg = _init_cfg(mode, memory)
+        cfg.chain.init_run, cfg.chain.critic_warmup, cfg.ppo.freeze_normalizer = str(tmp_path / "source"), warmup, True
+        trainer = ChainTrainer(cfg, tmp_path / f"warmup{warmup}", progress=False)
+        if mode == "simultaneous_shared":
+            trainer.stages = trainer.stages[:1]  # the stage that starts from the file (the next continues from it)
+        trainer.run()
+        started[warmup] = trainer.policies()
+    before = ChainTrainer(source, tmp_path / "source", progress=False).policies()
+    assert set(before) == set(started[1000]) == {0, 1}
+    obs = torch.randn(64, 33) * 2
+    for u in (0, 1):
+        for key in ("weights", "biases"):
+            for a, b in zip(before[u][key], started[1000][u][key], strict=True):
+                torch.testing.assert_close(a, b, rtol=0, atol=0)
+        torch.testing.assert_close(before[u]["obs_mean"], started[1000][u]["obs_mean"], rtol=0, atol=0)
+        torch.testing.assert_close(before[u]["obs_std"], started[1000][u]["obs_std"], rtol=0, atol=0)
+        assert ("gru" in started[1000][u]) == bool(memory)
+        assert not torch.allclose(_mean_action(before[u], obs), _mean_action(started[0][u], obs))
+    if mode == "chain":  # each UAV from its own file
+        assert not torch.allclose(_mean_action(before[0], obs), _mean_action(before[1], obs))
+
+
+def _mean_action(policy: dict, obs: torch.Tensor) -> torch.Tensor:
+    out = policy_forward(policy, obs)
+    return out[0] if isinstance(out, tuple) else out  # a GRU policy also returns its hidden state
+
+
+def test_init_run_refuses_what_does_not_fit(tmp_path):
+    from formation.chain import ChainTrainer, RunError
+    from formation.config import ConfigError, validate
+    from formation.policies import PolicyError
+
+    source = _init_cfg("simultaneous_shared", 0, steps=0)
+    source.chain.imitation_steps, source.chain.imitation_epochs = 160, 1
+    ChainTrainer(source, tmp_path / "source", progress=False).run()
+    cfg = _init_cfg("simultaneous_shared", 0)
+    cfg.chain.init_run = str(tmp_path / "source")
+    with pytest.raises(ConfigError, match="set ppo.freeze_normalizer=true"):
+        validate(cfg)
+    cfg.ppo.freeze_normalizer = True
+    cfg.chain.imitation_steps = 160
+    with pytest.raises(ConfigError, match="chain.init_run: starts the actors from a finished run's policies"):
+        validate(cfg)
+    cfg.chain.imitation_steps = 0
+    validate(cfg)
+    cfg.ppo.hidden_dims = [32, 32]
+    with pytest.raises(PolicyError, match=r"has layers \[\(64, 33\), \(64, 64\), \(3, 64\)\], this run's actor"):
+        ChainTrainer(cfg, tmp_path / "run", progress=False).run()
+    cfg.ppo.hidden_dims, cfg.ppo.rnn_hidden_dim = [64, 64], 8
+    with pytest.raises(PolicyError, match="has no GRU memory"):
+        ChainTrainer(cfg, tmp_path / "run", progress=False).run()
+    cfg.ppo.rnn_hidden_dim, cfg.ppo.observe_escape = 0, True
+    with pytest.raises(PolicyError, match="records observe_escape=None, this run True"):
+        ChainTrainer(cfg, tmp_path / "run", progress=False).run()
+    cfg.ppo.observe_escape, cfg.chain.init_run = False, str(tmp_path / "nothing")
+    with pytest.raises(RunError, match="is not a run dir with policies/"):
+        ChainTrainer(cfg, tmp_path / "run", progress=False).run()
+    assert not (tmp_path / "run").exists()  # refused before any work

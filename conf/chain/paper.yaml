@@ -43,5 +43,8 @@ select_every: 0
 hard_fraction: 0.0
 # training episodes the APF flies once per run to find its failures, count (ours; used when hard_fraction > 0)
 hard_screen: 4000
+# a finished run dir whose policies/uav<i>.pt start each UAV's first stage, path (ours; null = off: fresh
+# actors or the imitation fit); needs imitation_steps 0, and ppo.freeze_normalizer where the actor normalises
+init_run: null
 # each stage goes on with the episodes the last one left in flight; needs mode simultaneous_shared (ours; false = every stage starts its envs at step 0)
 continue_episodes: false
