@@ -692,6 +692,9 @@ def validate(cfg: Config) -> None:
                                   "the imitation fit: set chain.imitation_steps=0")
             if cfg.chain.mode == "simultaneous_independent":
                 raise ConfigError("chain.init_run", "is not supported with chain.mode=simultaneous_independent")
+            if cfg.ppo.std == "state":
+                raise ConfigError("chain.init_run", "a policy file holds the mean's layers only, not a per-state std: "
+                                  "ppo.std=state starts from scratch")
             if cfg.ppo.obs_normalization and not cfg.ppo.freeze_normalizer:
                 raise ConfigError("chain.init_run", "a policy file keeps its observation statistics but not how many "
                                   "samples made them: set ppo.freeze_normalizer=true (or ppo.obs_normalization=false)")

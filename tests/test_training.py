@@ -1345,7 +1345,10 @@ def test_init_run_refuses_what_does_not_fit(tmp_path):
     cfg.chain.imitation_steps = 160
     with pytest.raises(ConfigError, match="chain.init_run: starts the actors from a finished run's policies"):
         validate(cfg)
-    cfg.chain.imitation_steps = 0
+    cfg.chain.imitation_steps, cfg.ppo.std = 0, "state"
+    with pytest.raises(ConfigError, match="ppo.std=state starts from scratch"):
+        validate(cfg)
+    cfg.ppo.std = "axis"
     validate(cfg)
     cfg.ppo.hidden_dims = [32, 32]
     with pytest.raises(PolicyError, match=r"has layers \[\(64, 33\), \(64, 64\), \(3, 64\)\], this run's actor"):
