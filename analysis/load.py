@@ -9,7 +9,8 @@ An *arm* is what the jobs' overrides say differs between them, less the seed (``
 arms ``experiment=paper`` and ``experiment=no_heuristic``, two seeds each. A *group* is one controller
 of one arm (``PPO experiment=paper``); a controller whose evaluations are identical in every arm (the APF
 of a training sweep that only changes training keys) is one group, ``APF``, and identical evaluations are
-counted once (``duplicate`` is true on the others), so they do not pose as independent seeds.
+counted once (``duplicate`` is true on the others), so they do not pose as independent seeds. A start taken from
+another run of the same seed (``chain.init_run=results/ARM/seed2``) names the arm without its ``/seed<S>`` part.
 
     study = load("multirun/run/2026-12-12_10-00-00")
     study.metrics      # one row per evaluation (job x controller): the job's metrics.json
@@ -182,12 +183,20 @@ def _key(override: str) -> str:
     return override.lstrip("+~").split("=", 1)[0]
 
 
+def _arm_override(override: str) -> str:
+    """An override as it names an arm: ``chain.init_run`` without a last ``/seed<S>`` (each seed's job starts from the
+    same seed's run of the arm it names, so the seeds are one arm)."""
+    if _key(override) == "chain.init_run":
+        return re.sub(r"/seed\d+/?$", "", override.rstrip("/"))
+    return override
+
+
 def assign_arms(jobs: list[Job]) -> list[str]:
     """Set ``job.arm`` from the overrides that differ between jobs (less seeds and bookkeeping); arm order."""
     kept = []
     for job in jobs:
         seed_key = SEED_KEY[job.kind]
-        kept.append([o for o in job.overrides
+        kept.append([_arm_override(o) for o in job.overrides
                      if _key(o) != seed_key and _key(o) not in NOT_AN_ARM and not _key(o).startswith("hydra")])
     common = set.intersection(*(set(k) for k in kept)) if kept else set()
     for job, overrides in zip(jobs, kept, strict=True):

@@ -371,3 +371,17 @@ def test_a_target_walled_in_by_trees_is_unreachable_and_a_gap_opens_it():
     assert reachable(ring[2:], starts, targets, radius=0.3, margin=0.1).tolist() == [True, True]  # needs 0.8 m
     assert reachable(ring[2:], starts, targets, radius=0.3, margin=0.15).tolist() == [False, True]  # 0.9 m
     assert reachable(np.empty((0, 2)), starts, targets, radius=0.3).all()
+
+
+def test_a_start_from_the_same_seeds_run_of_another_arm_is_one_arm():
+    """``chain.init_run=results/A`` (seed 0) and ``.../A/seed2`` (seed 2) are two seeds of one arm; another start
+    is another arm."""
+    from analysis.load import Job, assign_arms
+
+    def job(seed: int, init: str) -> Job:
+        return Job(f"j{seed}{init}", Path("."), "train", {}, ["experiment=ours", f"chain.init_run={init}",
+                                                               f"seed={seed}"], seed, None)
+
+    jobs = [job(0, "results/A"), job(2, "results/A/seed2"), job(1, "results/A/seed1/"), job(0, "results/B")]
+    assert assign_arms(jobs) == ["chain.init_run=results/A", "chain.init_run=results/B"]
+    assert [j.arm for j in jobs][:3] == ["chain.init_run=results/A"] * 3
