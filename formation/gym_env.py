@@ -24,6 +24,13 @@ def _as(cls, value):
     return value if isinstance(value, cls) else cls(**value)
 
 
+def _pilots(sim: ForestSim, apf: APFConfig, teammates: str, learner: int) -> Pilots:
+    """The learner external, every other UAV flown by the APF (compiled as the simulator's step is) or hovering."""
+    mate = (APF(apf, sim.env_cfg, sim.num_envs, sim.num_uavs, sim.device, compile=sim.compile)
+            if teammates == "apf" else Hover())
+    return Pilots(sim.num_uavs, mate).assign(learner, None)
+
+
 class ForestEnv(gym.Env):
     """One UAV's view of one forest; the other UAVs are flown by ``teammates``.
 
@@ -49,7 +56,8 @@ class ForestEnv(gym.Env):
 
     ## Starting State
     The formation in its pattern around (0, 0, 2.5); a fresh forest of 40 trees and targets 5-6 m ahead,
-    drawn from (split, seed, episode): ``reset(seed=s)`` restarts the stream at episode 0 of seed s.
+    drawn from (split, seed, episode): ``reset(seed=s)`` restarts the stream at episode 0 of seed s, a later
+    ``reset()`` takes the next episode, ``reset(options={"episode": k})`` flies episode k of the current seed.
 
     ## Episode End
     Terminated on the learner's collision (if ``reward.collision_ends_episode``) or when every UAV is within
@@ -58,8 +66,8 @@ class ForestEnv(gym.Env):
     ## Arguments
     ``learner`` (UAV index, default the formation centre), ``env``, ``reward``, ``apf``, ``heuristic``
     (dataclasses or dicts; ``heuristic=None`` adds no guidance), ``teammates`` (``apf`` or ``hover``),
-    ``split`` (``train`` or ``eval``), ``device``, ``compile`` (the simulator's step: ``off``, ``auto``, ``on``;
-    compiling costs some 20 s once, then a step of this one env is several times faster).
+    ``split`` (``train`` or ``eval``), ``device``, ``compile`` (the simulator's step and the APF's: ``off``,
+    ``auto``, ``on``; compiling costs some 20 s once, then a step of this one env is several times faster).
     """
 
     metadata = {"render_modes": []}
@@ -90,10 +98,7 @@ class ForestEnv(gym.Env):
         self.pilots = self._pilots()
 
     def _pilots(self) -> Pilots:
-        sim = self.sim
-        mate = (APF(self.apf_cfg, self.env_cfg, 1, sim.num_uavs, sim.device) if self.teammates == "apf"
-                else Hover())
-        return Pilots(sim.num_uavs, mate).assign(self.learner, None)
+        return _pilots(self.sim, self.apf_cfg, self.teammates, self.learner)
 
     def _obs(self) -> np.ndarray:
         return self.sim.obs[0, self.learner].cpu().numpy().astype(np.float32)
@@ -102,6 +107,8 @@ class ForestEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._seed, self._episode = int(seed), 0
+        if options and "episode" in options:
+            self._episode = int(options["episode"])
         self.sim.set_episode_stream(self._seed)
         self.sim.reset(episodes=torch.tensor([self._episode]))
         self._episode += 1
@@ -124,3 +131,102 @@ class ForestEnv(gym.Env):
         info = {"terms": dict(zip(TERMS, result.terms[0, i].tolist(), strict=True)),
                 "cause": CAUSES[int(result.cause[0, i])], "success": bool(result.success[0])}
         return self._obs(), reward, bool(result.terminated[0]), bool(result.timeout[0]), info
+
+
+class ForestVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` forests of :class:`ForestEnv` stepped as one batch by the simulator (no loop over envs):
+    what ``gymnasium.make_vec("formation/Forest-v0", num_envs)`` returns (its ``vector_entry_point``).
+
+    The same task, spaces and arguments as :class:`ForestEnv` (spaces batched on a first axis of ``num_envs``);
+    observations, rewards and flags are numpy arrays. Episodes: ``reset(seed=s)`` starts env i on episode i of
+    seed s (``options={"episode": k}``: episode k + i); an env whose episode ended takes the next unused episode
+    of the stream, the i-th such env of a step (in env order) the next index plus i, as in training.
+
+    Autoreset: ``AutoresetMode.NEXT_STEP``, Gymnasium's default. The step in which an env's episode ends returns
+    that episode's last observation and ``terminated`` or ``truncated``; the env's next step ignores its action
+    and returns the first observation of its next episode, reward 0, neither flag set.
+
+    ``infos`` (arrays over the envs): ``terms`` (num_envs, 4): R_obs, R_pc, R_fc, R_vs of the learner;
+    ``cause``: its collision cause (``none``, ``tree``, ``uav``, ``ground``, ...); ``success``: the episode ended
+    with every UAV at its target; ``episode_index``: the episode the returned observation belongs to. Each key
+    ``k`` has Gymnasium's mask ``_k`` (all true).
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, learner: int | None = None, env: EnvConfig | dict | None = None,
+                 reward: RewardConfig | dict | None = None, apf: APFConfig | dict | None = None,
+                 heuristic: HeuristicConfig | dict | None = None, teammates: str = "apf", split: str = "train",
+                 device: str = "cpu", compile: str = "off"):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self.env_cfg, self.reward_cfg = _as(EnvConfig, env), _as(RewardConfig, reward)
+        self.apf_cfg = _as(APFConfig, apf)
+        self.heuristic_cfg = None if heuristic is None else _as(HeuristicConfig, heuristic)
+        validate_env(self.env_cfg)
+        offsets = formation_offsets(self.env_cfg.pattern, self.env_cfg.num_uavs, self.env_cfg.spacing)
+        self.learner = centre_uav(offsets) if learner is None else int(learner)
+        if not 0 <= self.learner < self.env_cfg.num_uavs:
+            raise ValueError(f"learner {self.learner} does not exist (num_uavs = {self.env_cfg.num_uavs})")
+        if teammates not in ("apf", "hover"):
+            raise ValueError(f"teammates must be 'apf' or 'hover', got {teammates!r}")
+        self.teammates = teammates
+        watched = torch.zeros(self.env_cfg.num_uavs, dtype=torch.bool)
+        watched[self.learner] = self.reward_cfg.collision_ends_episode
+        self.sim = ForestSim(self.env_cfg, self.reward_cfg, self.num_envs, device=device, split=split,
+                             watched=watched, auto_reset="next_step", compile=compile)
+        limit = np.float32(self.env_cfg.max_speed)
+        self.single_action_space = gym.spaces.Box(-limit, limit, (3,), np.float32)
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (self.sim.obs_dim,), np.float32)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.pilots = _pilots(self.sim, self.apf_cfg, self.teammates, self.learner)
+        self._seed = 0
+        self._all = torch.arange(self.num_envs, device=self.sim.device)
+
+    def _obs(self) -> np.ndarray:
+        return self.sim.obs[:, self.learner].cpu().numpy().astype(np.float32)
+
+    def _infos(self, terms: torch.Tensor, cause: torch.Tensor, success: torch.Tensor) -> dict:
+        infos = {"terms": terms.cpu().numpy().astype(np.float32),
+                 "cause": np.array(CAUSES, dtype=object)[cause.cpu().numpy()], "success": success.cpu().numpy(),
+                 "episode_index": self.sim.state.episode.cpu().numpy().copy()}  # the state changes in place
+        every = np.ones(self.num_envs, dtype=bool)
+        return infos | {f"_{k}": every for k in list(infos)}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._seed = int(seed)
+        first = int(options["episode"]) if options and "episode" in options else None
+        if seed is not None or first is not None:
+            self.sim.set_episode_stream(self._seed, next_episode=first or 0)
+        self.sim.reset()  # the next num_envs episodes of the stream
+        self.pilots.reset(self._all)
+        e = self.num_envs
+        zeros = torch.zeros(e, dtype=torch.long)
+        return self._obs(), self._infos(torch.zeros(e, len(TERMS)), zeros, zeros.bool())
+
+    def step(self, actions):
+        sim, i, st = self.sim, self.learner, self.sim.state
+        request = torch.as_tensor(np.asarray(actions, dtype=np.float32), device=sim.device).view(self.num_envs, 1, 3)
+        if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
+            guide = heuristic_velocity(st.pos, st.targets, self.heuristic_cfg.lam, self.heuristic_cfg.eps)
+            request = request + guide[:, i: i + 1]
+        restarting = sim.finished.clone()  # ended in the last step: they stand still now, then start anew
+        before = (st.targets[:, i].contiguous() - st.pos[:, i].contiguous()).norm(dim=-1)
+        result = sim.step(self.pilots.actions(sim, request))
+        st = sim.state
+        after = (st.targets[:, i].contiguous() - st.pos[:, i].contiguous()).norm(dim=-1)
+        self.pilots.reset(restarting.nonzero().squeeze(-1))
+        r = self.reward_cfg
+        cause = result.cause[:, i]
+        extra = shaping(cause, result.success, before, after, r.collision_penalty, r.progress_weight,
+                        r.arrival_bonus)
+        terms = torch.where(restarting.unsqueeze(-1), 0.0, result.terms[:, i])
+        cause = torch.where(restarting, 0, cause)
+        reward = torch.where(restarting, 0.0, terms.sum(-1) + extra)
+        infos = self._infos(terms, cause, result.success)
+        return (self._obs(), reward.cpu().numpy().astype(np.float64), result.terminated.cpu().numpy(),
+                result.timeout.cpu().numpy(), infos)

@@ -130,18 +130,24 @@ class ForestSim:
         seed: seed of the episode stream.
         watched: UAVs whose collision ends the episode, shape (N,) bool; default all (evaluation).
         auto_reset: reset finished envs in place with the next episode index (training); otherwise they
-            stay finished until :meth:`reset` (evaluation in fixed batches).
+            stay finished until :meth:`reset` (evaluation in fixed batches). ``"next_step"``: reset them at the
+            next step instead, which they spend standing still (their outcome is not ``done``), so a step's
+            observation of a finished env is its episode's last (Gymnasium's next-step autoreset).
         compile: ``off``, ``on`` or ``auto`` for the step (:func:`kernels.sim_step_t`); see :func:`compiled`.
         episode_pool: (episode keys, fraction) for :meth:`set_episode_pool`, from the first episode on.
     """
 
     def __init__(self, env: EnvConfig, reward: RewardConfig, num_envs: int, device: str | torch.device = "cpu",
-                 split: str = "train", seed: int = 0, watched: torch.Tensor | None = None, auto_reset: bool = True,
+                 split: str = "train", seed: int = 0, watched: torch.Tensor | None = None,
+                 auto_reset: bool | str = True,
                  compile: str = "off", episode_pool: tuple[torch.Tensor, float] | None = None):
         self.env_cfg, self.reward_cfg = env, reward
         self.num_envs, self.num_uavs = num_envs, env.num_uavs
         self.device = torch.device(device)
-        self.split, self.seed, self.auto_reset = split, seed, auto_reset
+        if auto_reset not in (True, False, "next_step"):
+            raise ValueError(f"auto_reset must be True, False or 'next_step', got {auto_reset!r}")
+        self.split, self.seed, self.auto_reset = split, seed, bool(auto_reset)
+        self.reset_next_step = auto_reset == "next_step"
         self.offsets = torch.as_tensor(formation_offsets(env.pattern, env.num_uavs, env.spacing),
                                        dtype=torch.float32, device=self.device)
         self.watched = (torch.ones(env.num_uavs, dtype=torch.bool, device=self.device) if watched is None
@@ -259,18 +265,20 @@ class ForestSim:
         sampled ahead, the i-th finished env (in env order) taking the next episode index plus i.
         """
         st = self.state
-        layouts, slot0 = None, 0
+        layouts, slot0, resets = None, 0, 0
         if self.auto_reset:
             layouts, slot0 = self._layouts.window(self.split, self.seed, self._next_episode, self.num_envs)
+            if self.reset_next_step:
+                resets = int(self.finished.sum())
         # kernels.EpisodeState is SimState plus ``finished``, field for field (a NamedTuple the graph can take)
         before = kernels.EpisodeState(**{f.name: getattr(st, f.name) for f in fields(st)}, finished=self.finished)
         scalars = torch.tensor([slot0, self._next_episode], dtype=torch.int64, device=self.device)
         after, self.obs, outcome = kernels.sim_step(before, actions, self.offsets, self.watched, layouts, scalars[0],
                                                     scalars[1], self.params, self._obs_params, self.env_cfg.max_steps,
-                                                    step_t=self._step_t)
+                                                    step_t=self._step_t, reset_finished=self.reset_next_step)
         self._end_episodes(before, after)
         if self.auto_reset:
-            self._next_episode += int(outcome.done.sum())
+            self._next_episode += resets if self.reset_next_step else int(outcome.done.sum())
         return outcome
 
     def _end_episodes(self, before: kernels.EpisodeState, after: kernels.EpisodeState) -> None:

@@ -107,6 +107,49 @@ def test_gymnasium_id_still_passes_check_env():
         check_env(env.unwrapped)
 
 
+def test_make_vec_steps_the_envs_as_one_batch_with_the_single_envs_episodes():
+    """``gymnasium.make_vec`` gives the batched vector env; each of its envs flies the episodes that
+    ``ForestEnv.reset(seed, options={"episode": k})`` flies, with Gymnasium's next-step autoreset between them."""
+    from formation.gym_env import ForestVectorEnv
+
+    options = {"env": {"num_uavs": 4, "pattern": "line", "max_steps": 30}, "reward": {"collision_ends_episode": True}}
+    num_envs, steps, seed = 4, 75, 3
+    venv = gymnasium.make_vec("formation/Forest-v0", num_envs=num_envs, **options)
+    assert isinstance(venv.unwrapped, ForestVectorEnv)
+    assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
+    assert venv.observation_space.shape == (num_envs, 33) and venv.action_space.shape == (num_envs, 3)
+    obs, infos = venv.reset(seed=seed)
+    np.testing.assert_array_equal(infos["episode_index"], np.arange(num_envs))
+    actions = np.random.default_rng(0).uniform(-0.4, 0.4, (steps, num_envs, 3)).astype(np.float32)
+    flown = [(obs, None, None, None, infos["episode_index"])]
+    for t in range(steps):
+        obs, reward, terminated, truncated, infos = venv.step(actions[t])
+        flown.append((obs, reward, terminated, truncated, infos["episode_index"]))
+    single = gymnasium.make("formation/Forest-v0", **options).unwrapped
+    episodes_seen = set()
+    for i in range(num_envs):
+        t, restarts = 0, 0
+        while t < steps:
+            episode = int(flown[t][4][i])
+            episodes_seen.add(episode)
+            first, _ = single.reset(seed=seed, options={"episode": episode})
+            np.testing.assert_allclose(flown[t][0][i], first, atol=1e-5, rtol=0)
+            while t < steps:
+                o, r, te, tr, _ = single.step(actions[t, i])
+                t += 1
+                vo, vr, vte, vtr, _ = flown[t]
+                np.testing.assert_allclose(vo[i], o, atol=1e-5, rtol=0)
+                assert vr[i] == pytest.approx(r, abs=1e-4) and (vte[i], vtr[i]) == (te, tr)
+                if te or tr:
+                    break
+            if t < steps:  # the next step restarts the env: its action is ignored, reward 0, no flag
+                t += 1
+                restarts += 1
+                assert flown[t][1][i] == 0.0 and not flown[t][2][i] and not flown[t][3][i]
+        assert restarts >= 1  # 30-step episodes in 75 steps
+    assert len(episodes_seen) > num_envs and episodes_seen == set(range(len(episodes_seen)))
+
+
 # ---------------------------------------------------------------- exported policies
 def _tiny_run(run_dir: Path, rnn_hidden_dim: int = 0) -> Path:
     cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=60),
