@@ -46,6 +46,7 @@ from formation.patterns import centre_uav, formation_offsets
 from formation.policies import (
     FrozenPolicies,
     PolicyError,
+    check_policy_fits,
     load_actor_from_policy,
     load_policy,
     policy_from_actor,
@@ -551,16 +552,9 @@ class ChainTrainer:
                     raise PolicyError(f"chain.init_run: {path} records {key}={policy.get(key)!r}, this run "
                                       f"{self.policy_extras.get(key)!r}: set the ppo options of the run that made it")
             ppo = self.cfg.ppo
-            if ("gru" in policy) != (ppo.rnn_hidden_dim > 0):
-                raise PolicyError(f"chain.init_run: {path} {'has' if 'gru' in policy else 'has no'} GRU memory, this "
-                                  f"run's actor {'has' if ppo.rnn_hidden_dim else 'has none'}: set ppo.rnn_hidden_dim "
-                                  "as the run that made it")
             sizes = [ppo.rnn_hidden_dim or policy_obs_dim(policy), *ppo.hidden_dims, 3]
-            wanted = [(o, i) for i, o in zip(sizes[:-1], sizes[1:], strict=True)]
-            theirs = [tuple(w.shape) for w in policy["weights"]]
-            if theirs != wanted or ("gru" in policy and policy["gru"]["weight_hh"].shape[1] != ppo.rnn_hidden_dim):
-                raise PolicyError(f"chain.init_run: {path} has layers {theirs}, this run's actor {wanted}: set "
-                                  "ppo.hidden_dims and ppo.rnn_hidden_dim as the run that made it")
+            check_policy_fits(policy, [(o, i) for i, o in zip(sizes[:-1], sizes[1:], strict=True)],
+                              ppo.rnn_hidden_dim, f"chain.init_run: {path}")
             out[u] = policy
         return out
 

@@ -73,18 +73,12 @@ def load_actor_from_policy(actor: torch.nn.Module, policy: dict, source: str = "
     ``ppo.rnn_hidden_dim`` or observation)."""
     state = actor.state_dict()
     layer_ids = sorted({int(m.group(1)) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k))})
-    ours = [tuple(state[f"mlp.{i}.weight"].shape) for i in layer_ids]
-    theirs = [tuple(w.shape) for w in policy["weights"]]
     distribution = getattr(actor, "distribution", None)
     if isinstance(distribution, HeteroscedasticGaussianDistribution):
         raise PolicyError("a policy file holds no per-state std: start ppo.std=state from scratch")
-    has_gru, wants_gru = "gru" in policy, "rnn.rnn.weight_ih_l0" in state
-    if has_gru != wants_gru:
-        raise PolicyError(f"{source} {'has' if has_gru else 'has no'} GRU memory, this run's actor "
-                          f"{'has' if wants_gru else 'has none'}: set ppo.rnn_hidden_dim as the run that made it")
-    if ours != theirs:
-        raise PolicyError(f"{source} has layers {theirs}, this run's actor {ours}: set ppo.hidden_dims and "
-                          "ppo.rnn_hidden_dim as the run that made it")
+    gru = state["rnn.rnn.weight_hh_l0"].shape[1] if "rnn.rnn.weight_hh_l0" in state else 0
+    check_policy_fits(policy, [tuple(state[f"mlp.{i}.weight"].shape) for i in layer_ids], gru, source)
+    has_gru = "gru" in policy
     new = dict(state)
     for i, w, b in zip(layer_ids, policy["weights"], policy["biases"], strict=True):
         new[f"mlp.{i}.weight"], new[f"mlp.{i}.bias"] = w, b
@@ -107,6 +101,19 @@ def load_actor_from_policy(actor: torch.nn.Module, policy: dict, source: str = "
         raise PolicyError(f"{source} normalises its observations, this run's actor does not: set "
                           "ppo.obs_normalization=true")
     actor.load_state_dict({k: v.to(state[k].device, state[k].dtype) for k, v in new.items()})
+
+
+def check_policy_fits(policy: dict, layers: list[tuple[int, int]], rnn_hidden_dim: int, source: str) -> None:
+    """Raise :class:`PolicyError` unless a policy file has a GRU memory of ``rnn_hidden_dim`` units (none for 0)
+    and MLP layers of these (out, in) shapes: what an actor of ``ppo.hidden_dims`` and ``ppo.rnn_hidden_dim`` has."""
+    has_gru = "gru" in policy
+    if has_gru != (rnn_hidden_dim > 0):
+        raise PolicyError(f"{source} {'has' if has_gru else 'has no'} GRU memory, this run's actor "
+                          f"{'has' if rnn_hidden_dim else 'has none'}: set ppo.rnn_hidden_dim as the run that made it")
+    theirs = [tuple(w.shape) for w in policy["weights"]]
+    if theirs != [tuple(x) for x in layers] or (has_gru and policy["gru"]["weight_hh"].shape[1] != rnn_hidden_dim):
+        raise PolicyError(f"{source} has layers {theirs}, this run's actor {layers}: set ppo.hidden_dims and "
+                          "ppo.rnn_hidden_dim as the run that made it")
 
 
 def policy_obs_dim(policy: dict) -> int:
