@@ -10,8 +10,9 @@ learner samples (the learning UAV's env steps) on each side:
 
 - **SB3**: ``stable_baselines3.PPO("MlpPolicy")`` on ``gymnasium.make("formation/Forest-v0")`` in its usual
   vectorised setup (``make_vec_env``: Monitor + DummyVecEnv or SubprocVecEnv, ``--sb3-envs`` envs);
-  or (``--sb3-vec batched``, with ``--sb3-envs 1024``) on the batched simulator our side trains on, behind SB3's
-  VecEnv interface, which leaves the two PPO implementations alone to compare;
+  or (``--sb3-vec batched``, with ``--sb3-envs 1024``) on the batched simulator, through
+  :class:`formation.sb3.ForestSB3VecEnv` (our step and APF compiled with ``--compile``), which leaves the two PPO
+  implementations alone to compare;
 - **ours**: rsl-rl's PPO through :class:`formation.chain.StageRunner` on :class:`LearnerVecEnv` (the batched
   :class:`ForestSim`, ``--envs`` envs, compiled step), as a chain stage runs it.
 
@@ -107,55 +108,6 @@ def make_forest(**kwargs):
     return gymnasium.make("formation/Forest-v0", **kwargs)
 
 
-def batched_sb3_env(cfg: TrainConfig, num_envs: int, compile_mode: str):
-    """SB3's VecEnv interface over :class:`LearnerVecEnv`, the batched simulator our side trains on (``--sb3-vec
-    batched``): the envs stepped as one batch, finished envs restarted in the same step (SB3's convention). A
-    restarted env's end state is gone, so time-outs come without ``terminal_observation`` and SB3 does not bootstrap
-    them (rsl-rl does, from ``time_outs``)."""
-    import gymnasium
-    from stable_baselines3.common.vec_env import VecEnv
-
-    class BatchedForest(VecEnv):
-        def __init__(self):
-            n = cfg.env.num_uavs
-            apf = APF(cfg.apf, cfg.env, num_envs, n, torch.device("cpu"), compile=compile_mode)
-            self.venv = LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, Pilots(n, apf).assign(LEARNER, None),
-                                      num_envs, seed=cfg.seed, compile=compile_mode)
-            limit = np.float32(cfg.env.max_speed)
-            super().__init__(num_envs, gymnasium.spaces.Box(-np.inf, np.inf, (self.venv.sim.obs_dim,), np.float32),
-                             gymnasium.spaces.Box(-limit, limit, (3,), np.float32))
-            self._actions = torch.zeros(num_envs, 3)
-
-        def reset(self):
-            return self.venv.get_observations()["policy"].numpy().copy()
-
-        def step_async(self, actions):
-            self._actions = torch.as_tensor(np.asarray(actions, np.float32))
-
-        def step_wait(self):
-            with torch.inference_mode():  # as rsl-rl steps it
-                obs, rewards, dones, _ = self.venv.step(self._actions)
-            return (obs["policy"].numpy().copy(), rewards.numpy().copy(), dones.numpy().copy(),
-                    [{} for _ in range(self.num_envs)])
-
-        def close(self):
-            pass
-
-        def get_attr(self, attr_name, indices=None):
-            return [getattr(self, attr_name)] * len(self._get_indices(indices))
-
-        def set_attr(self, attr_name, value, indices=None):
-            setattr(self, attr_name, value)
-
-        def env_method(self, method_name, *args, indices=None, **kwargs):
-            raise NotImplementedError("the batched envs have no per-env methods")
-
-        def env_is_wrapped(self, wrapper_class, indices=None):
-            return [False] * len(self._get_indices(indices))
-
-    return BatchedForest()
-
-
 def sb3_policy(model) -> dict:
     """SB3's MlpPolicy actor as a project policy file (same layout as :func:`policy_from_actor`)."""
     net = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
@@ -183,7 +135,10 @@ def train_sb3(cfg: TrainConfig, iterations: int, args: argparse.Namespace) -> tu
     torch.set_num_threads(args.sb3_threads)
     started = time.perf_counter()
     if args.sb3_vec == "batched":
-        vec = batched_sb3_env(cfg, args.sb3_envs, args.compile)
+        from formation.sb3 import ForestSB3VecEnv
+
+        kwargs = {k: v for k, v in env_kwargs.items() if k != "threads"} | {"compile": args.compile}
+        vec = ForestSB3VecEnv(args.sb3_envs, seed=cfg.seed, **kwargs)
     else:
         vec = make_vec_env(make_forest, n_envs=args.sb3_envs, seed=cfg.seed, vec_env_cls=vec_cls,
                            env_kwargs=env_kwargs)
@@ -233,8 +188,8 @@ def main() -> None:
     parser.add_argument("--steps-per-env", type=int, default=24, help="our rollout length per env and update")
     parser.add_argument("--sb3-envs", type=int, default=8, help="SB3's vectorised envs (its usual 2-8)")
     parser.add_argument("--sb3-vec", default="dummy", choices=["dummy", "subproc", "batched"],
-                        help="SB3's DummyVecEnv or SubprocVecEnv of the Gymnasium id, or (batched) our batched "
-                             "simulator behind SB3's VecEnv interface: the learners alone compared")
+                        help="SB3's DummyVecEnv or SubprocVecEnv of the Gymnasium id, or (batched) the batched "
+                             "simulator as an SB3 VecEnv (formation.sb3): the learners alone compared")
     parser.add_argument("--sb3-compile", default="off", choices=["off", "auto", "on"],
                         help="compile the Gymnasium env's simulator step (off: the id's default)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads of our side")

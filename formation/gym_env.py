@@ -12,7 +12,7 @@ from formation.apf import APF
 from formation.config import APFConfig, EnvConfig, HeuristicConfig, RewardConfig, validate_env
 from formation.controllers import Hover, Pilots
 from formation.heuristic import heuristic_velocity
-from formation.kernels import CAUSES
+from formation.kernels import CAUSES, clip_action
 from formation.patterns import centre_uav, formation_offsets
 from formation.rewards import TERMS, shaping
 from formation.sim import ForestSim
@@ -22,6 +22,25 @@ def _as(cls, value):
     if value is None:
         return cls()
     return value if isinstance(value, cls) else cls(**value)
+
+
+def _task(view, env, reward, apf, heuristic, learner: int | None, teammates: str) -> torch.Tensor:
+    """Set a view's task (``env_cfg``, ``reward_cfg``, ``apf_cfg``, ``heuristic_cfg``, ``learner``, ``teammates``)
+    from its arguments, checked; returns the UAVs whose collision ends an episode (the learner's, if it does)."""
+    view.env_cfg, view.reward_cfg = _as(EnvConfig, env), _as(RewardConfig, reward)
+    view.apf_cfg = _as(APFConfig, apf)
+    view.heuristic_cfg = None if heuristic is None else _as(HeuristicConfig, heuristic)
+    validate_env(view.env_cfg)
+    offsets = formation_offsets(view.env_cfg.pattern, view.env_cfg.num_uavs, view.env_cfg.spacing)
+    view.learner = centre_uav(offsets) if learner is None else int(learner)
+    if not 0 <= view.learner < view.env_cfg.num_uavs:
+        raise ValueError(f"learner {view.learner} does not exist (num_uavs = {view.env_cfg.num_uavs})")
+    if teammates not in ("apf", "hover"):
+        raise ValueError(f"teammates must be 'apf' or 'hover', got {teammates!r}")
+    view.teammates = teammates
+    watched = torch.zeros(view.env_cfg.num_uavs, dtype=torch.bool)
+    watched[view.learner] = view.reward_cfg.collision_ends_episode
+    return watched
 
 
 def _pilots(sim: ForestSim, apf: APFConfig, teammates: str, learner: int) -> Pilots:
@@ -76,19 +95,7 @@ class ForestEnv(gym.Env):
                  reward: RewardConfig | dict | None = None, apf: APFConfig | dict | None = None,
                  heuristic: HeuristicConfig | dict | None = None, teammates: str = "apf", split: str = "train",
                  device: str = "cpu", compile: str = "off"):
-        self.env_cfg, self.reward_cfg = _as(EnvConfig, env), _as(RewardConfig, reward)
-        self.apf_cfg = _as(APFConfig, apf)
-        self.heuristic_cfg = None if heuristic is None else _as(HeuristicConfig, heuristic)
-        validate_env(self.env_cfg)
-        offsets = formation_offsets(self.env_cfg.pattern, self.env_cfg.num_uavs, self.env_cfg.spacing)
-        self.learner = centre_uav(offsets) if learner is None else int(learner)
-        if not 0 <= self.learner < self.env_cfg.num_uavs:
-            raise ValueError(f"learner {self.learner} does not exist (num_uavs = {self.env_cfg.num_uavs})")
-        if teammates not in ("apf", "hover"):
-            raise ValueError(f"teammates must be 'apf' or 'hover', got {teammates!r}")
-        self.teammates = teammates
-        watched = torch.zeros(self.env_cfg.num_uavs, dtype=torch.bool)
-        watched[self.learner] = self.reward_cfg.collision_ends_episode
+        watched = _task(self, env, reward, apf, heuristic, learner, teammates)
         self.sim = ForestSim(self.env_cfg, self.reward_cfg, 1, device=device, split=split, watched=watched,
                              auto_reset=False, compile=compile)
         limit = np.float32(self.env_cfg.max_speed)
@@ -142,14 +149,17 @@ class ForestVectorEnv(gym.vector.VectorEnv):
     seed s (``options={"episode": k}``: episode k + i); an env whose episode ended takes the next unused episode
     of the stream, the i-th such env of a step (in env order) the next index plus i, as in training.
 
-    Autoreset: ``AutoresetMode.NEXT_STEP``, Gymnasium's default. The step in which an env's episode ends returns
-    that episode's last observation and ``terminated`` or ``truncated``; the env's next step ignores its action
-    and returns the first observation of its next episode, reward 0, neither flag set.
+    Autoreset (``autoreset_mode``): ``next_step`` (Gymnasium's default): the step in which an env's episode ends
+    returns that episode's last observation and ``terminated`` or ``truncated``; the env's next step ignores its
+    action and returns the first observation of its next episode, reward 0, neither flag set. ``same_step``: the
+    step in which an episode ends returns the next episode's first observation with the flags, and the ended
+    episode's last observation in ``infos["final_obs"]`` (an object array, None for the envs that go on) and its
+    ``infos`` in ``infos["final_info"]`` (it costs a second observation per step).
 
     ``infos`` (arrays over the envs): ``terms`` (num_envs, 4): R_obs, R_pc, R_fc, R_vs of the learner;
     ``cause``: its collision cause (``none``, ``tree``, ``uav``, ``ground``, ...); ``success``: the episode ended
-    with every UAV at its target; ``episode_index``: the episode the returned observation belongs to. Each key
-    ``k`` has Gymnasium's mask ``_k`` (all true).
+    with every UAV at its target; ``episode_index``: the episode the step was in. Each key ``k`` has Gymnasium's
+    mask ``_k``.
     """
 
     metadata = {"render_modes": [], "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
@@ -157,25 +167,20 @@ class ForestVectorEnv(gym.vector.VectorEnv):
     def __init__(self, num_envs: int = 1, learner: int | None = None, env: EnvConfig | dict | None = None,
                  reward: RewardConfig | dict | None = None, apf: APFConfig | dict | None = None,
                  heuristic: HeuristicConfig | dict | None = None, teammates: str = "apf", split: str = "train",
-                 device: str = "cpu", compile: str = "off"):
+                 device: str = "cpu", compile: str = "off", autoreset_mode: str = "next_step"):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        modes = {"next_step": gym.vector.AutoresetMode.NEXT_STEP, "same_step": gym.vector.AutoresetMode.SAME_STEP}
+        mode = getattr(autoreset_mode, "name", autoreset_mode).lower()
+        if mode not in modes:
+            raise ValueError(f"autoreset_mode must be 'next_step' or 'same_step', got {autoreset_mode!r}")
+        self.same_step = mode == "same_step"
+        self.metadata = {**self.metadata, "autoreset_mode": modes[mode]}
         self.num_envs = int(num_envs)
-        self.env_cfg, self.reward_cfg = _as(EnvConfig, env), _as(RewardConfig, reward)
-        self.apf_cfg = _as(APFConfig, apf)
-        self.heuristic_cfg = None if heuristic is None else _as(HeuristicConfig, heuristic)
-        validate_env(self.env_cfg)
-        offsets = formation_offsets(self.env_cfg.pattern, self.env_cfg.num_uavs, self.env_cfg.spacing)
-        self.learner = centre_uav(offsets) if learner is None else int(learner)
-        if not 0 <= self.learner < self.env_cfg.num_uavs:
-            raise ValueError(f"learner {self.learner} does not exist (num_uavs = {self.env_cfg.num_uavs})")
-        if teammates not in ("apf", "hover"):
-            raise ValueError(f"teammates must be 'apf' or 'hover', got {teammates!r}")
-        self.teammates = teammates
-        watched = torch.zeros(self.env_cfg.num_uavs, dtype=torch.bool)
-        watched[self.learner] = self.reward_cfg.collision_ends_episode
+        watched = _task(self, env, reward, apf, heuristic, learner, teammates)
         self.sim = ForestSim(self.env_cfg, self.reward_cfg, self.num_envs, device=device, split=split,
-                             watched=watched, auto_reset="next_step", compile=compile)
+                             watched=watched, auto_reset=True if self.same_step else "next_step", compile=compile,
+                             final_obs=self.same_step)
         limit = np.float32(self.env_cfg.max_speed)
         self.single_action_space = gym.spaces.Box(-limit, limit, (3,), np.float32)
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (self.sim.obs_dim,), np.float32)
@@ -188,10 +193,10 @@ class ForestVectorEnv(gym.vector.VectorEnv):
     def _obs(self) -> np.ndarray:
         return self.sim.obs[:, self.learner].cpu().numpy().astype(np.float32)
 
-    def _infos(self, terms: torch.Tensor, cause: torch.Tensor, success: torch.Tensor) -> dict:
+    def _infos(self, terms: torch.Tensor, cause: torch.Tensor, success: torch.Tensor, episode: torch.Tensor) -> dict:
         infos = {"terms": terms.cpu().numpy().astype(np.float32),
                  "cause": np.array(CAUSES, dtype=object)[cause.cpu().numpy()], "success": success.cpu().numpy(),
-                 "episode_index": self.sim.state.episode.cpu().numpy().copy()}  # the state changes in place
+                 "episode_index": episode.cpu().numpy().copy()}  # a copy: the state changes in place
         every = np.ones(self.num_envs, dtype=bool)
         return infos | {f"_{k}": every for k in list(infos)}
 
@@ -206,7 +211,7 @@ class ForestVectorEnv(gym.vector.VectorEnv):
         self.pilots.reset(self._all)
         e = self.num_envs
         zeros = torch.zeros(e, dtype=torch.long)
-        return self._obs(), self._infos(torch.zeros(e, len(TERMS)), zeros, zeros.bool())
+        return self._obs(), self._infos(torch.zeros(e, len(TERMS)), zeros, zeros.bool(), self.sim.state.episode)
 
     def step(self, actions):
         sim, i, st = self.sim, self.learner, self.sim.state
@@ -214,19 +219,35 @@ class ForestVectorEnv(gym.vector.VectorEnv):
         if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
             guide = heuristic_velocity(st.pos, st.targets, self.heuristic_cfg.lam, self.heuristic_cfg.eps)
             request = request + guide[:, i: i + 1]
-        restarting = sim.finished.clone()  # ended in the last step: they stand still now, then start anew
-        before = (st.targets[:, i].contiguous() - st.pos[:, i].contiguous()).norm(dim=-1)
-        result = sim.step(self.pilots.actions(sim, request))
-        st = sim.state
-        after = (st.targets[:, i].contiguous() - st.pos[:, i].contiguous()).norm(dim=-1)
-        self.pilots.reset(restarting.nonzero().squeeze(-1))
+        # next_step: the envs whose episode ended in the last step stand still in this one, then start anew
+        restarting = torch.zeros_like(sim.finished) if self.same_step else sim.finished.clone()
+        episode = st.episode.clone()
+        start, target = st.pos[:, i].contiguous(), st.targets[:, i].contiguous()
+        full = self.pilots.actions(sim, request)
+        result = sim.step(full)
+        # the learner's end-of-step position, also where the env restarted in the step (p + dt * clip(a), as the
+        # simulator moves it)
+        executed, _ = clip_action(full[:, i], sim.params.max_speed, sim.params.ball)
+        before, after = (target - start).norm(dim=-1), (target - start - sim.params.dt * executed).norm(dim=-1)
+        restarted = result.done if self.same_step else restarting
+        self.pilots.reset(restarted.nonzero().squeeze(-1))
         r = self.reward_cfg
         cause = result.cause[:, i]
         extra = shaping(cause, result.success, before, after, r.collision_penalty, r.progress_weight,
                         r.arrival_bonus)
         terms = torch.where(restarting.unsqueeze(-1), 0.0, result.terms[:, i])
         cause = torch.where(restarting, 0, cause)
-        reward = torch.where(restarting, 0.0, terms.sum(-1) + extra)
-        infos = self._infos(terms, cause, result.success)
-        return (self._obs(), reward.cpu().numpy().astype(np.float64), result.terminated.cpu().numpy(),
-                result.timeout.cpu().numpy(), infos)
+        reward = torch.where(restarting, 0.0, terms.sum(-1) + extra).cpu().numpy().astype(np.float64)
+        terminated, truncated = result.terminated.cpu().numpy(), result.timeout.cpu().numpy()
+        infos = self._infos(terms, cause, result.success, torch.where(restarting, st.episode, episode))
+        if self.same_step:
+            done = terminated | truncated
+            final = np.full(self.num_envs, None, dtype=object)
+            if done.any():
+                last = sim.final_obs[:, i].cpu().numpy().astype(np.float32)
+                for e in np.flatnonzero(done).tolist():
+                    final[e] = last[e]
+            ended = {k: v for k, v in infos.items() if not k.startswith("_")}
+            infos |= {"final_obs": final, "_final_obs": done,
+                      "final_info": ended | {f"_{k}": done for k in ended}, "_final_info": done}
+        return self._obs(), reward, terminated, truncated, infos

@@ -567,29 +567,34 @@ def reset_from_layouts(st: EpisodeState, done: torch.Tensor, layouts: Layouts, s
 
 def sim_step_t(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, watched: torch.Tensor,
                layouts: Layouts | None, slot0: torch.Tensor, next_episode: torch.Tensor, prm: StepParams,
-               op: ObsParams, max_steps: int, reset_finished: bool = False
-               ) -> tuple[EpisodeState, torch.Tensor, Outcome]:
+               op: ObsParams, max_steps: int, reset_finished: bool = False, final_obs: bool = False
+               ) -> tuple[EpisodeState, torch.Tensor, Outcome, torch.Tensor | None]:
     """:func:`sim_step` on env-last tensors (offsets (3, N, 1), watched (N, 1)); returns env-last tensors but
-    the observation (E, N, D). This is the function the simulator compiles."""
+    the observations (E, N, D). This is the function the simulator compiles."""
     out = _physics_t(st.pos, actions, st.targets, st.trees, st.tree_idx, st.leader, st.leader_target, offsets, prm)
     new, outcome = end_episodes(st, out, watched, prm.dt, max_steps)
+    final = None
     if layouts is not None:
+        if final_obs:  # every env's observation before the resets: the last one of the episodes that ended
+            final = env_first(_observe_t(new.pos, new.vel, new.targets, new.trees, new.leader, offsets, op).obs)
         # the envs whose episode ended in this step, or (``reset_finished``) those that had ended before it
         new = reset_from_layouts(new, st.finished if reset_finished else outcome.done, layouts, slot0, next_episode)
     obs = _observe_t(new.pos, new.vel, new.targets, new.trees, new.leader, offsets, op)
     # the observation is assembled from realized buffers (tree_idx is an output): writing it env-first here
     # is cheaper than a transposing copy afterwards
-    return new._replace(tree_idx=obs.tree_idx), env_first(obs.obs), outcome
+    return new._replace(tree_idx=obs.tree_idx), env_first(obs.obs), outcome, final
 
 
 def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, watched: torch.Tensor,
              layouts: Layouts | None, slot0: torch.Tensor, next_episode: torch.Tensor, prm: StepParams,
-             op: ObsParams, max_steps: int, step_t=sim_step_t, reset_finished: bool = False
-             ) -> tuple[EpisodeState, torch.Tensor, Outcome]:
+             op: ObsParams, max_steps: int, step_t=sim_step_t, reset_finished: bool = False,
+             final_obs: bool = False) -> tuple[EpisodeState, torch.Tensor, Outcome, torch.Tensor | None]:
     """One whole simulator step: fly ``actions`` (E, N, 3), book the episodes, restart the finished envs from
     ``layouts`` (env-last, see :class:`LayoutQueue`; None: no automatic reset), observe. The envs restarted are
     those whose episode ended in this step, or with ``reset_finished`` those that had ended before it (they stood
     still in this step): their episode's last observation was the previous step's (Gymnasium's next-step reset).
+    With ``final_obs`` and automatic resets the fourth output is every env's observation before the resets (E, N, D):
+    the last one of an episode that ended in this step; otherwise None.
 
     Takes and returns the env-first shapes of ``sim.SimState``: the new state (with the new ``tree_idx``),
     the observation (E, N, D) and the step's outcome. The work is ``step_t`` (:func:`sim_step_t`, or its
@@ -600,9 +605,10 @@ def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, wat
     ever). Packing and views are eager: inside a compiled graph each output view would cost more than the view.
     """
     packed = EpisodeState(*(env_last(x).contiguous() for x in st))
-    new, obs, outcome = step_t(packed, env_last(actions).contiguous(), env_last(offsets).unsqueeze(-1),
-                               watched.unsqueeze(-1), layouts, slot0, next_episode, prm, op, max_steps, reset_finished)
-    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_first(x) for x in outcome))
+    new, obs, outcome, final = step_t(packed, env_last(actions).contiguous(), env_last(offsets).unsqueeze(-1),
+                                      watched.unsqueeze(-1), layouts, slot0, next_episode, prm, op, max_steps,
+                                      reset_finished, final_obs)
+    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_first(x) for x in outcome)), final
 
 
 # ---------------------------------------------------------------------------------------------- reset layouts

@@ -133,6 +133,9 @@ class ForestSim:
             stay finished until :meth:`reset` (evaluation in fixed batches). ``"next_step"``: reset them at the
             next step instead, which they spend standing still (their outcome is not ``done``), so a step's
             observation of a finished env is its episode's last (Gymnasium's next-step autoreset).
+        final_obs: with same-step resets (``auto_reset=True``), keep after every step the observation of every env
+            before the resets in :attr:`final_obs` (the last observation of the episodes that ended; it costs a
+            second observation per step).
         compile: ``off``, ``on`` or ``auto`` for the step (:func:`kernels.sim_step_t`); see :func:`compiled`.
         episode_pool: (episode keys, fraction) for :meth:`set_episode_pool`, from the first episode on.
     """
@@ -140,7 +143,8 @@ class ForestSim:
     def __init__(self, env: EnvConfig, reward: RewardConfig, num_envs: int, device: str | torch.device = "cpu",
                  split: str = "train", seed: int = 0, watched: torch.Tensor | None = None,
                  auto_reset: bool | str = True,
-                 compile: str = "off", episode_pool: tuple[torch.Tensor, float] | None = None):
+                 compile: str = "off", episode_pool: tuple[torch.Tensor, float] | None = None,
+                 final_obs: bool = False):
         self.env_cfg, self.reward_cfg = env, reward
         self.num_envs, self.num_uavs = num_envs, env.num_uavs
         self.device = torch.device(device)
@@ -148,6 +152,11 @@ class ForestSim:
             raise ValueError(f"auto_reset must be True, False or 'next_step', got {auto_reset!r}")
         self.split, self.seed, self.auto_reset = split, seed, bool(auto_reset)
         self.reset_next_step = auto_reset == "next_step"
+        if final_obs and (not self.auto_reset or self.reset_next_step):
+            raise ValueError("final_obs is for same-step resets (auto_reset=True)")
+        self.keep_final_obs = final_obs
+        self.final_obs: torch.Tensor | None = None
+        """With ``final_obs``: the observation (E, N, D) of every env after the last step, before its resets."""
         self.offsets = torch.as_tensor(formation_offsets(env.pattern, env.num_uavs, env.spacing),
                                        dtype=torch.float32, device=self.device)
         self.watched = (torch.ones(env.num_uavs, dtype=torch.bool, device=self.device) if watched is None
@@ -273,9 +282,10 @@ class ForestSim:
         # kernels.EpisodeState is SimState plus ``finished``, field for field (a NamedTuple the graph can take)
         before = kernels.EpisodeState(**{f.name: getattr(st, f.name) for f in fields(st)}, finished=self.finished)
         scalars = torch.tensor([slot0, self._next_episode], dtype=torch.int64, device=self.device)
-        after, self.obs, outcome = kernels.sim_step(before, actions, self.offsets, self.watched, layouts, scalars[0],
-                                                    scalars[1], self.params, self._obs_params, self.env_cfg.max_steps,
-                                                    step_t=self._step_t, reset_finished=self.reset_next_step)
+        after, self.obs, outcome, self.final_obs = kernels.sim_step(
+            before, actions, self.offsets, self.watched, layouts, scalars[0], scalars[1], self.params,
+            self._obs_params, self.env_cfg.max_steps, step_t=self._step_t, reset_finished=self.reset_next_step,
+            final_obs=self.keep_final_obs)
         self._end_episodes(before, after)
         if self.auto_reset:
             self._next_episode += resets if self.reset_next_step else int(outcome.done.sum())

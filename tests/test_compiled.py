@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from formation.config import EnvConfig, RewardConfig
 from formation.sim import ForestSim
 
 
-def test_compiled_step_matches_eager():
+@pytest.mark.parametrize("resets", ["same_step", "next_step", "same_step_final_obs"])
+def test_compiled_step_matches_eager(resets):
+    """Also with the vector env's resets: a finished env standing still for a step (``auto_reset="next_step"``),
+    and every env observed before the resets too (``final_obs``)."""
     env, reward = EnvConfig(), RewardConfig()
-    eager = ForestSim(env, reward, num_envs=8, seed=5, compile="off")
-    fast = ForestSim(env, reward, num_envs=8, seed=5, compile="on")
+    options = {"auto_reset": "next_step" if resets == "next_step" else True, "final_obs": resets.endswith("final_obs")}
+    eager = ForestSim(env, reward, num_envs=8, seed=5, compile="off", **options)
+    fast = ForestSim(env, reward, num_envs=8, seed=5, compile="on", **options)
     torch.testing.assert_close(fast.obs, eager.obs)
     gen = torch.Generator().manual_seed(0)
     dones = 0
@@ -26,6 +31,8 @@ def test_compiled_step_matches_eager():
             torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-5, atol=1e-4, msg=name)
         torch.testing.assert_close(fast.state.pos, eager.state.pos, rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(fast.obs, eager.obs, rtol=1e-5, atol=1e-5)
+        if options["final_obs"]:
+            torch.testing.assert_close(fast.final_obs, eager.final_obs, rtol=1e-5, atol=1e-5)
         assert torch.equal(fast.state.tree_idx, eager.state.tree_idx)
         assert torch.equal(fast.finished, eager.finished)
         dones += int(a.done.sum())
@@ -33,8 +40,6 @@ def test_compiled_step_matches_eager():
 
 
 def test_auto_falls_back_to_eager_when_compiled_code_fails(monkeypatch):
-    import pytest
-
     from formation import sim as sim_module
 
     def broken_compile(fn, **kwargs):

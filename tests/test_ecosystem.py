@@ -107,47 +107,90 @@ def test_gymnasium_id_still_passes_check_env():
         check_env(env.unwrapped)
 
 
-def test_make_vec_steps_the_envs_as_one_batch_with_the_single_envs_episodes():
+@pytest.mark.parametrize("mode", ["next_step", "same_step"])
+def test_make_vec_steps_the_envs_as_one_batch_with_the_single_envs_episodes(mode):
     """``gymnasium.make_vec`` gives the batched vector env; each of its envs flies the episodes that
-    ``ForestEnv.reset(seed, options={"episode": k})`` flies, with Gymnasium's next-step autoreset between them."""
+    ``ForestEnv.reset(seed, options={"episode": k})`` flies with the same actions, with Gymnasium's next-step
+    autoreset between them (a restart step: action ignored, reward 0, no flag) or its same-step autoreset (the next
+    episode's first observation at once, the last one in ``infos["final_obs"]``)."""
     from formation.gym_env import ForestVectorEnv
 
     options = {"env": {"num_uavs": 4, "pattern": "line", "max_steps": 30}, "reward": {"collision_ends_episode": True}}
     num_envs, steps, seed = 4, 75, 3
-    venv = gymnasium.make_vec("formation/Forest-v0", num_envs=num_envs, **options)
+    venv = gymnasium.make_vec("formation/Forest-v0", num_envs=num_envs, autoreset_mode=mode, **options)
     assert isinstance(venv.unwrapped, ForestVectorEnv)
-    assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
+    assert venv.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode(
+        {"next_step": "NextStep", "same_step": "SameStep"}[mode])
     assert venv.observation_space.shape == (num_envs, 33) and venv.action_space.shape == (num_envs, 3)
     obs, infos = venv.reset(seed=seed)
     np.testing.assert_array_equal(infos["episode_index"], np.arange(num_envs))
     actions = np.random.default_rng(0).uniform(-0.4, 0.4, (steps, num_envs, 3)).astype(np.float32)
-    flown = [(obs, None, None, None, infos["episode_index"])]
+    flown = [(obs, None, None, None, infos)]
     for t in range(steps):
-        obs, reward, terminated, truncated, infos = venv.step(actions[t])
-        flown.append((obs, reward, terminated, truncated, infos["episode_index"]))
+        flown.append(venv.step(actions[t]))
     single = gymnasium.make("formation/Forest-v0", **options).unwrapped
     episodes_seen = set()
     for i in range(num_envs):
-        t, restarts = 0, 0
+        t, episode, ends = 0, i, 0
+        first, _ = single.reset(seed=seed, options={"episode": episode})
+        np.testing.assert_allclose(flown[0][0][i], first, atol=1e-5, rtol=0)
         while t < steps:
-            episode = int(flown[t][4][i])
             episodes_seen.add(episode)
-            first, _ = single.reset(seed=seed, options={"episode": episode})
-            np.testing.assert_allclose(flown[t][0][i], first, atol=1e-5, rtol=0)
-            while t < steps:
-                o, r, te, tr, _ = single.step(actions[t, i])
-                t += 1
-                vo, vr, vte, vtr, _ = flown[t]
+            o, r, te, tr, _ = single.step(actions[t, i])
+            t += 1
+            vo, vr, vte, vtr, vinfo = flown[t]
+            assert vinfo["episode_index"][i] == episode
+            assert vr[i] == pytest.approx(r, abs=1e-4) and (vte[i], vtr[i]) == (te, tr)
+            if not (te or tr):
                 np.testing.assert_allclose(vo[i], o, atol=1e-5, rtol=0)
-                assert vr[i] == pytest.approx(r, abs=1e-4) and (vte[i], vtr[i]) == (te, tr)
-                if te or tr:
-                    break
-            if t < steps:  # the next step restarts the env: its action is ignored, reward 0, no flag
+                continue
+            ends += 1
+            if t == steps:
+                break
+            if mode == "next_step":  # the episode's last observation now, a restart step next
+                np.testing.assert_allclose(vo[i], o, atol=1e-5, rtol=0)
                 t += 1
-                restarts += 1
-                assert flown[t][1][i] == 0.0 and not flown[t][2][i] and not flown[t][3][i]
-        assert restarts >= 1  # 30-step episodes in 75 steps
+                vo, vr, vte, vtr, vinfo = flown[t]
+                assert vr[i] == 0.0 and not vte[i] and not vtr[i]
+                episode = int(vinfo["episode_index"][i])
+            else:  # the next episode's first observation now, the last one in final_obs
+                assert vinfo["_final_obs"][i] and vinfo["final_info"]["episode_index"][i] == episode
+                np.testing.assert_allclose(vinfo["final_obs"][i], o, atol=1e-5, rtol=0)
+                episode = int(flown[t + 1][4]["episode_index"][i])
+            first, _ = single.reset(seed=seed, options={"episode": episode})
+            np.testing.assert_allclose(vo[i], first, atol=1e-5, rtol=0)
+        assert ends >= 2  # 30-step episodes in 75 steps
     assert len(episodes_seen) > num_envs and episodes_seen == set(range(len(episodes_seen)))
+
+
+def test_sb3_trains_on_the_batched_envs_with_terminal_observations():
+    """``formation.sb3.ForestSB3VecEnv``: SB3's VecEnv over the batched envs; an ended episode's last observation
+    is the single env's, time-outs are marked for bootstrapping, and SB3's PPO trains on it."""
+    sb3 = pytest.importorskip("stable_baselines3")
+    from formation.sb3 import ForestSB3VecEnv
+
+    options = {"env": {"num_uavs": 4, "pattern": "line", "max_steps": 12}, "reward": {"collision_ends_episode": True}}
+    env = ForestSB3VecEnv(4, seed=2, **options)
+    obs = env.reset()
+    assert obs.shape == (4, 33)
+    actions = np.random.default_rng(1).uniform(-0.4, 0.4, (12, 4, 3)).astype(np.float32)
+    for t in range(12):
+        obs, rewards, dones, infos = env.step(actions[t])
+    single = gymnasium.make("formation/Forest-v0", **options).unwrapped
+    for e in range(4):
+        if not dones[e]:
+            continue  # (a crash ended this env's episode before the time limit)
+        single.reset(seed=2, options={"episode": e})
+        for t in range(12):
+            last, _, terminated, truncated, _ = single.step(actions[t, e])
+        np.testing.assert_allclose(infos[e]["terminal_observation"], last, atol=1e-5, rtol=0)
+        assert infos[e]["TimeLimit.truncated"] == (truncated and not terminated)
+        first, _ = single.reset(seed=2, options={"episode": int(env.env.sim.state.episode[e])})
+        np.testing.assert_allclose(obs[e], first, atol=1e-5, rtol=0)
+    assert dones.any()
+    model = sb3.PPO("MlpPolicy", env, n_steps=8, batch_size=16, n_epochs=1, seed=0, device="cpu")
+    model.learn(64)
+    assert model.num_timesteps == 64
 
 
 # ---------------------------------------------------------------- exported policies
