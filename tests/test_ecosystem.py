@@ -287,6 +287,25 @@ def test_readme_onnx_example_runs(tiny_run):
     assert "success:" in out.stdout
 
 
+@pytest.mark.parametrize("marker", ["gymnasium.make_vec", "ForestSB3VecEnv"])
+def test_readme_vector_env_examples_run(marker):
+    """The README's ```python blocks for the batched vector env and SB3, run at tiny sizes (each size named in
+    the block is replaced, and must be there to be replaced)."""
+    pytest.importorskip("stable_baselines3")
+    readme = (ROOT / "README.md").read_text()
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", readme, re.S) if marker in b and "import" in b]
+    assert len(blocks) == 1, f"one README example uses {marker}"
+    code = blocks[0]
+    tiny = {"1024": "4", 'compile="auto"': 'compile="off"'}
+    if marker == "ForestSB3VecEnv":
+        tiny |= {"n_steps=24, batch_size=6144": "n_steps=8, batch_size=16", "learn(1_000_000)": "learn(32)"}
+    for old, new in tiny.items():
+        assert old in code, f"the README example no longer has {old}"
+        code = code.replace(old, new)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+
+
 def test_tensorboard_reads_the_stage_logs(tiny_run):
     from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
 
