@@ -163,6 +163,22 @@ def test_make_vec_steps_the_envs_as_one_batch_with_the_single_envs_episodes(mode
     assert len(episodes_seen) > num_envs and episodes_seen == set(range(len(episodes_seen)))
 
 
+def test_vector_env_refuses_what_it_cannot_do():
+    from formation.gym_env import ForestVectorEnv
+    from formation.sim import ForestSim
+
+    with pytest.raises(ValueError, match="autoreset_mode must be 'next_step' or 'same_step'"):
+        ForestVectorEnv(2, autoreset_mode="disabled")
+    with pytest.raises(ValueError, match="num_envs must be at least 1"):
+        ForestVectorEnv(0)
+    with pytest.raises(ValueError, match="learner 9 does not exist"):
+        ForestVectorEnv(2, learner=9)
+    with pytest.raises(ValueError, match="final_obs is for same-step resets"):
+        ForestSim(EnvConfig(num_uavs=3), RewardConfig(), 2, auto_reset="next_step", final_obs=True)
+    with pytest.raises(ValueError, match="auto_reset must be True, False or 'next_step'"):
+        ForestSim(EnvConfig(num_uavs=3), RewardConfig(), 2, auto_reset="same")
+
+
 def test_sb3_trains_on_the_batched_envs_with_terminal_observations():
     """``formation.sb3.ForestSB3VecEnv``: SB3's VecEnv over the batched envs; an ended episode's last observation
     is the single env's, time-outs are marked for bootstrapping, and SB3's PPO trains on it."""
