@@ -86,7 +86,7 @@ class ForestEnv(gym.Env):
     ``learner`` (UAV index, default the formation centre), ``env``, ``reward``, ``apf``, ``heuristic``
     (dataclasses or dicts; ``heuristic=None`` adds no guidance), ``teammates`` (``apf`` or ``hover``),
     ``split`` (``train`` or ``eval``), ``device``, ``compile`` (the simulator's step and the APF's: ``off``,
-    ``auto``, ``on``; compiling costs some 20 s once, then a step of this one env is several times faster).
+    ``auto``, ``on``; compiling costs once, then a step of this one env is faster: README, "Ecosystem").
     """
 
     metadata = {"render_modes": []}
