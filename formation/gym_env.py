@@ -11,8 +11,9 @@ import torch
 from formation.apf import APF
 from formation.config import APFConfig, EnvConfig, HeuristicConfig, RewardConfig, validate_env
 from formation.controllers import Hover, Pilots
-from formation.heuristic import heuristic_velocity
-from formation.kernels import CAUSES, clip_action
+from formation.heuristic import guided
+from formation.kernels import CAUSES
+from formation.learner_env import learner_shaping
 from formation.patterns import centre_uav, formation_offsets
 from formation.rewards import TERMS, shaping
 from formation.sim import ForestSim
@@ -125,9 +126,7 @@ class ForestEnv(gym.Env):
     def step(self, action):
         sim, i = self.sim, self.learner
         request = torch.as_tensor(np.asarray(action, dtype=np.float32), device=sim.device).view(1, 1, 3)
-        if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
-            guide = heuristic_velocity(sim.state.pos, sim.state.targets, self.heuristic_cfg.lam, self.heuristic_cfg.eps)
-            request = request + guide[:, i: i + 1]
+        request = guided(request, sim.state.pos, sim.state.targets, self.heuristic_cfg, slice(i, i + 1))
         before = (sim.state.targets[0, i].contiguous() - sim.state.pos[0, i].contiguous()).norm()
         result = sim.step(self.pilots.actions(sim, request))
         after = (sim.state.targets[0, i].contiguous() - sim.state.pos[0, i].contiguous()).norm()
@@ -216,25 +215,18 @@ class ForestVectorEnv(gym.vector.VectorEnv):
     def step(self, actions):
         sim, i, st = self.sim, self.learner, self.sim.state
         request = torch.as_tensor(np.asarray(actions, dtype=np.float32), device=sim.device).view(self.num_envs, 1, 3)
-        if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
-            guide = heuristic_velocity(st.pos, st.targets, self.heuristic_cfg.lam, self.heuristic_cfg.eps)
-            request = request + guide[:, i: i + 1]
+        request = guided(request, st.pos, st.targets, self.heuristic_cfg, slice(i, i + 1))
         # next_step: the envs whose episode ended in the last step stand still in this one, then start anew
         restarting = torch.zeros_like(sim.finished) if self.same_step else sim.finished.clone()
         episode = st.episode.clone()
-        start, target = st.pos[:, i].contiguous(), st.targets[:, i].contiguous()
+        start, target = st.pos[:, i: i + 1].contiguous(), st.targets[:, i: i + 1].contiguous()
         full = self.pilots.actions(sim, request)
         result = sim.step(full)
-        # the learner's end-of-step position, also where the env restarted in the step (p + dt * clip(a), as the
-        # simulator moves it)
-        executed, _ = clip_action(full[:, i], sim.params.max_speed, sim.params.ball)
-        before, after = (target - start).norm(dim=-1), (target - start - sim.params.dt * executed).norm(dim=-1)
         restarted = result.done if self.same_step else restarting
         self.pilots.reset(restarted.nonzero().squeeze(-1))
-        r = self.reward_cfg
         cause = result.cause[:, i]
-        extra = shaping(cause, result.success, before, after, r.collision_penalty, r.progress_weight,
-                        r.arrival_bonus)
+        extra = learner_shaping(sim, full[:, i: i + 1], start, target, cause.unsqueeze(-1),
+                                result.success.unsqueeze(-1), self.reward_cfg)[:, 0]
         terms = torch.where(restarting.unsqueeze(-1), 0.0, result.terms[:, i])
         cause = torch.where(restarting, 0, cause)
         reward = torch.where(restarting, 0.0, terms.sum(-1) + extra).cpu().numpy().astype(np.float64)

@@ -18,6 +18,17 @@ def heuristic_velocity(pos: torch.Tensor, targets: torch.Tensor, lam: float, eps
     return lam * remaining / frobenius.clamp(min=eps)
 
 
+def guided(request: torch.Tensor, pos: torch.Tensor, targets: torch.Tensor, cfg: HeuristicConfig | None,
+           learners, scale: float = 1.0) -> torch.Tensor:
+    """The learners' requested velocities ``request`` (E, k, 3) plus the heuristic velocity (lambda times ``scale``)
+    of the UAVs ``learners`` (an index tensor or a slice of the N UAVs), before clipping; ``request`` itself
+    where ``cfg`` is None or the heuristic is off (schedule ``off``, lambda or ``scale`` 0). pos, targets (E, N, 3).
+    Every env that trains a policy (the chain's VecEnv, the Gymnasium and PettingZoo envs) guides through here."""
+    if cfg is None or cfg.schedule == "off" or scale <= 0 or cfg.lam <= 0:
+        return request
+    return request + heuristic_velocity(pos, targets, cfg.lam * scale, cfg.eps)[:, learners]
+
+
 def heuristic_scale(cfg: HeuristicConfig, progress: float) -> float:
     """Multiplier on lambda at ``progress`` in [0, 1] of a stage: 1 (constant), 1 - progress, or 0 (off)."""
     if cfg.schedule == "off":

@@ -15,10 +15,26 @@ from tensordict import TensorDict
 
 from formation.config import EnvConfig, HeuristicConfig, RewardConfig
 from formation.controllers import Controller, Pilots
-from formation.heuristic import heuristic_scale, heuristic_velocity
+from formation.heuristic import guided, heuristic_scale
 from formation.kernels import CAUSES, clip_action
 from formation.rewards import TERMS, shaping
 from formation.sim import ForestSim
+
+
+def learner_shaping(sim: ForestSim, actions: torch.Tensor, start: torch.Tensor, targets: torch.Tensor,
+                    cause: torch.Tensor, success: torch.Tensor, reward: RewardConfig) -> torch.Tensor:
+    """:func:`formation.rewards.shaping` of the learners for one step of an auto-resetting ``sim``, (E, k).
+
+    ``actions`` (E, k, 3): the learners' requests as flown; ``start``, ``targets`` (E, k, 3): their positions
+    before the step and their targets; ``cause`` (E, k), ``success`` (E, 1). The end-of-step position of an env
+    that restarted in the step is gone from the state, so it is rebuilt from the executed velocity (the simulator
+    moves p_new = p_old + dt * clip(a) the same way).
+    """
+    executed, _ = clip_action(actions, sim.params.max_speed, sim.params.ball)
+    before = (targets - start).norm(dim=-1)
+    after = (targets - start - sim.params.dt * executed).norm(dim=-1)
+    return shaping(cause, success, before, after, reward.collision_penalty, reward.progress_weight,
+                   reward.arrival_bonus)
 
 
 class EpisodeStats:
@@ -118,9 +134,7 @@ class LearnerVecEnv(VecEnv):
         scale = heuristic_scale(self.heuristic_cfg, self.progress)
         self.stats.scale_sum += scale
         self.stats.steps += 1
-        if scale > 0 and self.heuristic_cfg.lam > 0:
-            guide = heuristic_velocity(st.pos, st.targets, self.heuristic_cfg.lam * scale, self.heuristic_cfg.eps)
-            request = request + guide[:, self._idx]
+        request = guided(request, st.pos, st.targets, self.heuristic_cfg, self._idx, scale)
         if self.teacher is not None:
             t = time.perf_counter()
             self.labels.append(self.teacher.act(sim)[:, self._idx].reshape(self.num_envs, 3).clone())
@@ -134,11 +148,6 @@ class LearnerVecEnv(VecEnv):
         result = sim.step(full)
         if self.recorder is not None:
             self.recorder.after_step(sim, result, full)
-        # the end-of-step position of envs that reset is gone from the state: rebuild it from the executed
-        # velocity (the simulator computes p_new = p_old + dt * clip(a) the same way)
-        executed, _ = clip_action(full[:, self._idx], sim.params.max_speed, sim.params.ball)
-        before = (targets - start).norm(dim=-1)
-        after = (targets - start - sim.params.dt * executed).norm(dim=-1)
         t2 = time.perf_counter()
         finished = result.done.nonzero().squeeze(-1)
         self.pilots.reset(finished)
@@ -149,8 +158,7 @@ class LearnerVecEnv(VecEnv):
         terms = result.terms[:, self._idx]
         r = self.reward_cfg
         cause = result.cause[:, self._idx]
-        extra = shaping(cause, result.success.unsqueeze(-1), before, after, r.collision_penalty,
-                        r.progress_weight, r.arrival_bonus)
+        extra = learner_shaping(sim, full[:, self._idx], start, targets, cause, result.success.unsqueeze(-1), r)
         rewards = (terms.sum(-1) + extra).reshape(-1)
         dones = result.done.repeat_interleave(self.k)
         time_outs = result.timeout.unsqueeze(-1).expand(-1, self.k)

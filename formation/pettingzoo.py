@@ -27,7 +27,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from formation.config import EnvConfig, HeuristicConfig, RewardConfig, validate_env, validate_reward
-from formation.heuristic import heuristic_velocity
+from formation.heuristic import guided
 from formation.kernels import CAUSES
 from formation.rewards import TERMS, shaping
 from formation.sim import ForestSim
@@ -153,9 +153,7 @@ class ForestParallelEnv(ParallelEnv):
         sim = self.sim
         request = np.stack([np.asarray(actions[a], dtype=np.float32).reshape(3) for a in self.possible_agents])
         request = torch.as_tensor(request, device=sim.device).view(1, -1, 3)
-        if self.heuristic_cfg is not None and self.heuristic_cfg.schedule != "off":
-            request = request + heuristic_velocity(sim.state.pos, sim.state.targets, self.heuristic_cfg.lam,
-                                                   self.heuristic_cfg.eps)
+        request = guided(request, sim.state.pos, sim.state.targets, self.heuristic_cfg, slice(None))
         before = (sim.state.targets[0].contiguous() - sim.state.pos[0].contiguous()).norm(dim=-1)
         result = sim.step(request)
         # no auto-reset: the state is the step's end

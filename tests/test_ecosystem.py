@@ -112,10 +112,15 @@ def test_make_vec_steps_the_envs_as_one_batch_with_the_single_envs_episodes(mode
     """``gymnasium.make_vec`` gives the batched vector env; each of its envs flies the episodes that
     ``ForestEnv.reset(seed, options={"episode": k})`` flies with the same actions, with Gymnasium's next-step
     autoreset between them (a restart step: action ignored, reward 0, no flag) or its same-step autoreset (the next
-    episode's first observation at once, the last one in ``infos["final_obs"]``)."""
+    episode's first observation at once, the last one in ``infos["final_obs"]``). The rewards include the
+    heuristic and our shaping: the progress term, whose end position the vector env rebuilds where an env restarted
+    (``learner_env.learner_shaping``) and the single env reads from its state."""
     from formation.gym_env import ForestVectorEnv
 
-    options = {"env": {"num_uavs": 4, "pattern": "line", "max_steps": 30}, "reward": {"collision_ends_episode": True}}
+    options = {"env": {"num_uavs": 4, "pattern": "line", "max_steps": 30},
+               "reward": {"collision_ends_episode": True, "collision_penalty": -100.0, "progress_weight": 25.0,
+                          "arrival_bonus": 50.0},
+               "heuristic": {"lam": 0.2}}
     num_envs, steps, seed = 4, 75, 3
     venv = gymnasium.make_vec("formation/Forest-v0", num_envs=num_envs, autoreset_mode=mode, **options)
     assert isinstance(venv.unwrapped, ForestVectorEnv)
