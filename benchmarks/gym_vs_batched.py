@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import formation  # noqa: E402,F401 - registers formation/Forest-v0
+from formation import host  # noqa: E402
 from formation.apf import APF  # noqa: E402
 from formation.config import TrainConfig  # noqa: E402
 from formation.controllers import Hover, Pilots  # noqa: E402
@@ -110,7 +110,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     n = TrainConfig().env.num_uavs
-    print(f"# gym vs batched: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
+    print(f"# gym vs batched: {host.describe()}, "
           f"{args.threads} threads, batched: {args.envs} envs, compile={args.compile}; 1 random learner + {n - 1} "
           f"teammates")
     print("| teammates | simulator | envs stepped at once | env steps/s | UAV-steps/s | batched / this |")

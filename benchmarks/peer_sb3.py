@@ -39,7 +39,6 @@ import contextlib
 import io
 import json
 import math
-import platform
 import sys
 import time
 from dataclasses import asdict
@@ -51,6 +50,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from formation import host  # noqa: E402
 from formation.apf import APF  # noqa: E402
 from formation.chain import StageRunner, make_frozen_pilots, train_cfg_dict  # noqa: E402
 from formation.config import EvalConfig, HeuristicConfig, PPOConfig, TrainConfig  # noqa: E402
@@ -209,7 +209,7 @@ def main() -> None:
     retained = retain_freed_memory()  # as training does (sim.retain_memory), for both sides of this process
     per_update = args.envs * args.steps_per_env
     iterations = max(1, math.ceil(args.budget / per_update))
-    print(f"# peer comparison: torch {torch.__version__}, {platform.processor() or platform.machine()}; "
+    print(f"# peer comparison: {host.describe()}; "
           f"budget {args.budget:,} learner samples -> {iterations} updates of {per_update:,} samples each side; "
           f"malloc {'retains freed memory' if retained else 'default'}", flush=True)
     results: dict = {"meta": {"budget": args.budget, "iterations": iterations, "samples_per_update": per_update,

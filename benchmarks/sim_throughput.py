@@ -21,8 +21,6 @@ caches compiled code on disk, so a second run of this script compiles much faste
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
@@ -33,7 +31,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from formation import kernels, reference  # noqa: E402
+from formation import host, kernels, reference  # noqa: E402
 from formation.config import EnvConfig, RewardConfig  # noqa: E402
 from formation.naive import NaiveForestSim  # noqa: E402
 from formation.sim import ForestSim  # noqa: E402
@@ -131,8 +129,7 @@ def main() -> None:
     envs = args.envs or ([64, 1024] if args.quick else [1, 64, 256, 1024, 4096])
     threads = args.threads or ([2] if args.quick else [1, 2])
     env, reward = EnvConfig(), RewardConfig()
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, "
-          f"python {platform.python_version()}, load average {os.getloadavg()[0]:.2f}", flush=True)
+    print(f"# {host.describe()}", flush=True)
     rows, compile_times = [], []
     for num_threads in threads:
         torch.set_num_threads(num_threads)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import platform
 import statistics
 import sys
 import time
@@ -35,6 +34,7 @@ from rsl_rl.storage import RolloutStorage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from formation import host  # noqa: E402
 from formation.apf import APF  # noqa: E402
 from formation.chain import StageRunner, train_cfg_dict  # noqa: E402
 from formation.config import TrainConfig  # noqa: E402
@@ -121,7 +121,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     retained = args.malloc == "retain" and retain_freed_memory()
-    print(f"# train throughput: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
+    print(f"# train throughput: {host.describe()}, "
           f"{args.threads} threads, compile={args.compile}, "
           f"malloc {'retains freed memory' if retained else 'default'}, "
           "1 learner + 8 teammates, 24 steps/env, 5x4 updates")

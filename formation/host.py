@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import ctypes
+import os
 import platform
 import warnings
+from pathlib import Path
 
 import torch
 
@@ -44,3 +46,20 @@ def apply(sim: SimConfig) -> None:
     if sim.retain_memory and not retain_freed_memory():
         warnings.warn("sim.retain_memory: glibc's mallopt is not available here; malloc runs with its defaults",
                       stacklevel=2)
+
+
+def describe() -> str:
+    """The machine a benchmark ran on, for its header: CPU model, cores, the vector instructions torch's kernels
+    use here (``torch.backends.cpu.get_cpu_capability()``: AVX2, AVX512, ...; compiled code follows the CPU too,
+    so figures of one day compare with another's only on the same kind), torch and Python versions, load."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = f", load average {os.getloadavg()[0]:.2f}" if hasattr(os, "getloadavg") else ""
+    return (f"{model}, {os.cpu_count()} CPUs, {torch.backends.cpu.get_cpu_capability()} kernels, torch "
+            f"{torch.__version__}, python {platform.python_version()}{load}")
