@@ -184,6 +184,12 @@ done
 # them for arms)
 reference() {  # name, apf config
   local ref="$RUNS/reference/$1" start
+  # a reference already under $OUT (committed) for these episodes is kept: it would give the same figures
+  if [[ ! -f "$ref/metrics.json" && -f "$OUT/reference/$1/metrics.json" ]] && $PY -c "import json, sys
+m = json.load(open(sys.argv[1])); sys.exit((m['seed'], m['episodes']) != (int(sys.argv[2]), int(sys.argv[3])))" \
+      "$OUT/reference/$1/metrics.json" "$EVAL_SEED" "$EPISODES"; then
+    return
+  fi
   if [[ ! -f "$ref/metrics.json" ]]; then
     start=$(date +%s)
     $PY runners/evaluate.py controller=apf apf="$2" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" \
