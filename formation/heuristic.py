@@ -19,12 +19,16 @@ def heuristic_velocity(pos: torch.Tensor, targets: torch.Tensor, lam: float, eps
 
 
 def guided(request: torch.Tensor, pos: torch.Tensor, targets: torch.Tensor, cfg: HeuristicConfig | None,
-           learners, scale: float = 1.0) -> torch.Tensor:
+           learners, scale: float | None = None) -> torch.Tensor:
     """The learners' requested velocities ``request`` (E, k, 3) plus the heuristic velocity (lambda times ``scale``)
     of the UAVs ``learners`` (an index tensor or a slice of the N UAVs), before clipping; ``request`` itself
-    where ``cfg`` is None or the heuristic is off (schedule ``off``, lambda or ``scale`` 0). pos, targets (E, N, 3).
+    where ``cfg`` is None or the heuristic adds nothing (lambda or the scale 0). ``scale`` defaults to the
+    schedule's value at a stage's start (:func:`heuristic_scale`; 0 for ``off``). pos, targets (E, N, 3).
     Every env that trains a policy (the chain's VecEnv, the Gymnasium and PettingZoo envs) guides through here."""
-    if cfg is None or cfg.schedule == "off" or scale <= 0 or cfg.lam <= 0:
+    if cfg is None:
+        return request
+    scale = heuristic_scale(cfg, 0.0) if scale is None else scale
+    if scale <= 0 or cfg.lam <= 0:
         return request
     return request + heuristic_velocity(pos, targets, cfg.lam * scale, cfg.eps)[:, learners]
 
