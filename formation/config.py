@@ -340,6 +340,10 @@ class ChainConfig:
     """Refinement passes after the first (paper: up to 3)."""
     stage_eval_episodes: int = 100
     """Episodes of the quick evaluation after each stage (ours)."""
+    stage_eval_fresh: bool = False
+    """Each stage's quick evaluation, and its ``select_every`` scores, fly episodes of their own: stage k's are
+    episodes k E .. (k + 1) E - 1 of the quick evaluation's stream, E = ``stage_eval_episodes`` (ours; false: every
+    stage flies episodes 0 .. E - 1, so a policy kept by selection keeps the score it won on them)."""
     warm_start: bool = False
     """A UAV's first stage starts from the weights of the policy trained last (ours; paper: from scratch)."""
     imitation_steps: int = 0

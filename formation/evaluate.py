@@ -48,8 +48,10 @@ def _rows(result: StepResult, ended: torch.Tensor, seed: int, split: str) -> lis
     } for i in range(len(idx))]
 
 
-def run_episodes(cfg: Config, make_pilots: PilotsFactory, hook: EpisodeHook | None = None) -> list[dict]:
-    """Run episodes 0 .. cfg.eval.episodes - 1 of (cfg.eval.split, cfg.eval.seed), in batches.
+def run_episodes(cfg: Config, make_pilots: PilotsFactory, hook: EpisodeHook | None = None,
+                 first_episode: int = 0) -> list[dict]:
+    """Run episodes ``first_episode`` .. ``first_episode + cfg.eval.episodes - 1`` of (cfg.eval.split,
+    cfg.eval.seed), in batches.
 
     The forest, start and target of episode k depend only on (split, seed, k), so two controllers
     evaluated with the same settings fly exactly the same episodes (paired comparison).
@@ -59,8 +61,9 @@ def run_episodes(cfg: Config, make_pilots: PilotsFactory, hook: EpisodeHook | No
     rows: list[dict] = []
     bar = tqdm(total=ev.episodes, desc="evaluating", unit="ep", disable=not ev.progress, leave=False)
     sim = None
-    for first in range(0, ev.episodes, ev.batch_size):
-        count = min(ev.batch_size, ev.episodes - first)
+    stop = first_episode + ev.episodes
+    for first in range(first_episode, stop, ev.batch_size):
+        count = min(ev.batch_size, stop - first)
         if sim is None or sim.num_envs != count:
             sim = make_sim(cfg, count)
         with torch.inference_mode():  # a reused sim holds the inference tensors of the last batch's steps

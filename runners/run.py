@@ -81,14 +81,16 @@ def _differences(a, b, prefix: str = "") -> list[str]:
 
 def stage_evaluator(cfg: TrainConfig):
     """The quick evaluation after each stage: training split (never the reported one), trained policies
-    plus the APF for UAVs without one."""
+    plus the APF for UAVs without one; episodes 0 .. E - 1 of seed 10_000 + seed, or with
+    ``chain.stage_eval_fresh`` stage k's own E episodes of that seed."""
 
     def evaluate(policies: dict[int, dict], stage: int) -> dict:
         quick = TrainConfig(**{k: getattr(cfg, k) for k in ("env", "reward", "heuristic", "apf", "sim")})
         quick.eval.episodes = quick.eval.batch_size = cfg.chain.stage_eval_episodes
         quick.eval.split, quick.eval.seed, quick.eval.progress = "train", 10_000 + cfg.seed, False
-        rows = run_episodes(quick, make_frozen_pilots(quick, policies))
-        return summarize(rows, quick.eval.seed, cfg.env.dt) | {"stage": stage}
+        first = stage * quick.eval.episodes if cfg.chain.stage_eval_fresh else 0
+        rows = run_episodes(quick, make_frozen_pilots(quick, policies), first_episode=first)
+        return summarize(rows, quick.eval.seed, cfg.env.dt) | {"stage": stage, "first_episode": first}
 
     return evaluate
 

@@ -63,6 +63,35 @@ def test_paired_episodes_do_not_depend_on_the_batch_size():
         assert a["path_cost"] == pytest.approx(b["path_cost"], rel=1e-5) and a["collision"] == b["collision"]
     hover = run_episodes(cfg, lambda sim: Pilots(sim.num_uavs, Hover()))
     assert all(r["timeout"] and r["path_cost"] == 0 for r in hover)
+    cfg.eval.episodes = 3  # a later window of the same stream: the same episodes as in the whole run
+    later = run_episodes(cfg, apf, first_episode=3)
+    assert [r["episode"] for r in later] == [3, 4, 5]
+    for a, b in zip(whole[3:], later, strict=True):
+        assert a["path_cost"] == pytest.approx(b["path_cost"], rel=1e-5) and a["collision"] == b["collision"]
+
+
+@pytest.mark.parametrize("fresh", [False, True])
+def test_quick_evaluation_flies_each_stage_its_own_episodes_when_fresh(fresh):
+    """``chain.stage_eval_fresh``: stage k's quick evaluation flies episodes k E .. (k + 1) E - 1 of its stream;
+    without it every stage flies episodes 0 .. E - 1."""
+    from formation.chain import make_frozen_pilots
+    from formation.config import TrainConfig
+    from runners.run import stage_evaluator
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps, cfg.seed = 3, 30, 4
+    cfg.chain.stage_eval_episodes, cfg.chain.stage_eval_fresh = 3, fresh
+    evaluate = stage_evaluator(cfg)
+    stages = [evaluate({}, k) for k in (0, 2)]
+    assert [m["first_episode"] for m in stages] == ([0, 6] if fresh else [0, 0])
+    quick = TrainConfig(env=cfg.env)
+    quick.eval.episodes, quick.eval.split, quick.eval.seed, quick.eval.progress = 9, "train", 10_004, False
+    rows = run_episodes(quick, make_frozen_pilots(quick, {}))
+    for metrics, first in zip(stages, [0, 6 if fresh else 0], strict=True):
+        expected = summarize(rows[first:first + 3], quick.eval.seed, cfg.env.dt)
+        assert metrics["min_clearance_mean"] == pytest.approx(expected["min_clearance_mean"], rel=1e-5)
+        assert metrics["episodes"] == 3 and metrics["seed"] == 10_004
+    assert (stages[0]["min_clearance_mean"] != stages[1]["min_clearance_mean"]) == fresh
 
 
 def test_evaluate_command_writes_metrics_and_episodes(tmp_path):

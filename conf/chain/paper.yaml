@@ -13,6 +13,9 @@ steps_per_stage: 1000000
 rounds: 3
 # episodes of the quick evaluation after each stage, count (ours)
 stage_eval_episodes: 100
+# each stage's quick evaluation and selection scores fly episodes of their own (stage k: episodes k E .. (k + 1) E - 1
+# of the quick stream), bool (ours; false: every stage the same E episodes)
+stage_eval_fresh: false
 # a UAV's first stage starts from the weights of the policy trained last, bool (ours; paper: from scratch)
 warm_start: false
 # APF demonstration env steps the actor is fitted to before a UAV's first stage, count (ours; 0 = off: from scratch)
