@@ -16,6 +16,8 @@ another run of the same seed (``chain.init_run=results/ARM/seed2``) names the ar
     study.metrics      # one row per evaluation (job x controller): the job's metrics.json
     study.episodes     # one row per evaluation episode: the job's episodes.jsonl
     study.train        # one row per PPO iteration: the job's train.jsonl
+    study.stage_evals  # one row per stage: its quick evaluation (stages/<stage>/eval.json)
+    study.selection    # one row per ``chain.select_every`` score (stages/<stage>/selection.json)
     study.rollouts()   # one row per (evaluation, episode, step, UAV), from rollouts.mcap where present
 """
 
@@ -43,6 +45,9 @@ JOB_PARTS = ("eval", "stages", "policies", "export")
 """Subdirs that are parts of a training job, not jobs of their own."""
 REFERENCE_NAMES = ("paper", "chain")
 """Arm names taken as the reference of the ablation comparison when none is given."""
+STAGE_DIR = re.compile(r"stage(\d+)_r(\d+)_(?:uav(\d+)|all)$")
+"""A stage dir's name (``formation.chain.plan_stages``): index, round, and the learning UAV or ``all``."""
+STAGE_COLUMNS = ["job", "arm", "seed", "stage", "round", "uav", "stage_name"]
 
 
 class LoadError(Exception):
@@ -227,6 +232,27 @@ METRIC_COLUMNS = ("success_rate", "path_cost_mean", "stability_mean", "steps_mea
                   "min_clearance_mean", "timeout_rate", "seconds_mean", "episodes")
 
 
+def stage_tables(path: Path) -> tuple[list[dict], list[dict]]:
+    """The quick evaluations and selection scores of one training job's stages, in stage order: one row per
+    stage (``success_rate``, ``episodes``, ``first_episode``) and one per score (``iteration``, ``success_rate``,
+    ``kept``: the score of the policy the stage kept). ``uav`` is None where every UAV learns."""
+    evals, scores = [], []
+    dirs = [(m, d) for d in (path / "stages").glob("stage*") if (m := STAGE_DIR.match(d.name)) and d.is_dir()]
+    for m, d in sorted(dirs, key=lambda x: int(x[0].group(1))):
+        stage = {"stage": int(m.group(1)), "round": int(m.group(2)),
+                 "uav": int(m.group(3)) if m.group(3) is not None else None, "stage_name": d.name}
+        if (d / "eval.json").exists():
+            quick = read_json(d / "eval.json")
+            evals.append(stage | {"success_rate": quick.get("success_rate"), "episodes": quick.get("episodes"),
+                                  "first_episode": quick.get("first_episode", 0)})
+        if (d / "selection.json").exists():
+            record = read_json(d / "selection.json")
+            best = (record.get("best") or {}).get("iteration")
+            scores += [stage | {"iteration": r["iteration"], "success_rate": r["success_rate"],
+                                "kept": r["iteration"] == best} for r in record.get("scores", [])]
+    return evals, scores
+
+
 def metrics_row(metrics: dict) -> dict:
     """A metrics.json flattened into one table row: ``x_ci95`` -> ``x_lo``, ``x_hi``; collision_rate -> per cause."""
     row: dict[str, object] = {"eval_seed": metrics.get("seed"), "split": metrics.get("split")}
@@ -266,6 +292,12 @@ class Study:
     """One row per evaluation episode (episodes.jsonl); ``seed`` is the job's, ``eval_seed`` the episodes'."""
     train: pd.DataFrame
     """One row per PPO iteration (train.jsonl): stage, uav, round, learner steps, reward and its terms, rates."""
+    stage_evals: pd.DataFrame
+    """One row per stage with a quick evaluation (stages/<stage>/eval.json): stage, round, uav, stage_name,
+    success_rate, episodes, first_episode."""
+    selection: pd.DataFrame
+    """One row per selection score (stages/<stage>/selection.json): stage, round, uav, stage_name, iteration,
+    success_rate, kept."""
     differing: dict[str, dict[str, object]]
     """Config keys that differ between arms: key -> {arm: value}."""
     groups: list[str]
@@ -333,7 +365,7 @@ def load(root: str | Path, progress: bool = False) -> Study:
         raise LoadError(f"{root}: holds no runs (no run.json, nor metrics.json with config.yaml, at or below it)")
     jobs = [load_job(d, root) for d in dirs]
     arms = assign_arms(jobs)
-    job_rows, metric_rows, episode_frames, train_frames = [], [], [], []
+    job_rows, metric_rows, episode_frames, train_frames, stage_rows, selection_rows = [], [], [], [], [], []
     for job in tqdm(jobs, desc="jobs", disable=None if progress else True):
         labels = {"job": job.name, "arm": job.arm, "seed": job.seed}
         job_rows.append(labels | {"kind": job.kind, "git_commit": job.git_commit,
@@ -351,6 +383,10 @@ def load(root: str | Path, progress: bool = False) -> Study:
             for key, value in reversed(labels.items()):
                 frame.insert(0, key, value)
             episode_frames.append(frame)
+        if job.kind == "train":
+            evals, scores = stage_tables(job.path)
+            stage_rows += [labels | row for row in evals]
+            selection_rows += [labels | row for row in scores]
         if job.kind == "train" and (job.path / "train.jsonl").exists():
             frame = pd.DataFrame(read_jsonl(job.path / "train.jsonl"))
             for key, value in reversed(labels.items()):
@@ -368,7 +404,10 @@ def load(root: str | Path, progress: bool = False) -> Study:
     if not train.empty:
         train["stage_label"] = [f"stage {s}: UAV {u}, round {r}"
                                 for s, u, r in zip(train["stage"], train["uav"], train["round"], strict=True)]
-    return Study(root, jobs, arms, pd.DataFrame(job_rows), metrics, episodes, train, differing_keys(jobs), groups)
+    stage_evals = pd.DataFrame(stage_rows, columns=[*STAGE_COLUMNS, "success_rate", "episodes", "first_episode"])
+    selection = pd.DataFrame(selection_rows, columns=[*STAGE_COLUMNS, "iteration", "success_rate", "kept"])
+    return Study(root, jobs, arms, pd.DataFrame(job_rows), metrics, episodes, train, stage_evals, selection,
+                 differing_keys(jobs), groups)
 
 
 def _order_groups(metrics: pd.DataFrame, arms: list[str]) -> list[str]:

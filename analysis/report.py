@@ -274,10 +274,31 @@ def _training_section(doc: Document, study: Study, fig_dir: Path) -> None:
     _save(figures.chain_stages(train), fig_dir / "chain_stages.png")
     doc.img("chain_stages.png", "the chain's stages side by side: mean reward over each stage's learner steps, "
                                 "per arm (mean over seeds)")
+    _stage_eval_section(doc, study, fig_dir)
     last = train.sort_values("iteration").groupby(["arm", "stage"], sort=False).last().reset_index()
     doc.table(["arm", "stage", "learner steps", "mean reward", "success", "episode length"],
               [[r["arm"], r["stage_label"], str(int(r["learner_steps"])), fmt(r["mean_reward"]),
                 fmt(r["success_rate"], "%"), fmt(r["episode_length"])] for _, r in last.iterrows()])
+
+
+def _stage_eval_section(doc: Document, study: Study, fig_dir: Path) -> None:
+    """The quick evaluations after each stage and, where the runs selected, how often a stage kept a later policy."""
+    evals, selection = study.stage_evals, study.selection
+    if evals.empty:
+        return
+    _save(figures.stage_quick_evals(evals, selection), fig_dir / "stage_quick_evals.png")
+    doc.img("stage_quick_evals.png", "quick evaluation after each stage (training split), one line per job; filled "
+                                     "markers: the stage kept a later policy than its start (`chain.select_every`)")
+    rows = []
+    for (job, arm, seed), frame in evals.groupby(["job", "arm", "seed"], sort=False, dropna=False):
+        scored = selection[selection["job"] == job]
+        kept_later = scored[scored["kept"] & (scored["iteration"] > 0)]["stage"].nunique()
+        rows.append([arm, str(seed), str(len(frame)), fmt(frame["success_rate"].iloc[0], "%"),
+                     fmt(frame["success_rate"].iloc[-1], "%"),
+                     f"{kept_later} of {scored['stage'].nunique()}" if not scored.empty else "-",
+                     "own" if frame["first_episode"].nunique() > 1 else "the same"])
+    doc.table(["arm", "seed", "stages", "quick eval, first stage", "last stage", "stages that kept a later policy",
+               "episodes per stage"], rows)
 
 
 def _stability_section(doc: Document, study: Study, fig_dir: Path, max_episodes: int) -> None:

@@ -148,6 +148,12 @@ copy_small() {  # the files a reader needs, without checkpoints or recordings
   cp "$src"/policies/*.pt "$dst/policies/"
   if [[ -f "$src/hard_episodes.json" ]]; then cp "$src/hard_episodes.json" "$dst/"; fi   # chain.hard_fraction's
   for c in ppo apf; do cp "$src"/eval/$c/{metrics.json,episodes.jsonl} "$dst/eval/$c/"; done
+  local f stage
+  for f in "$src"/stages/*/eval.json "$src"/stages/*/selection.json; do   # each stage's quick evaluation and scores
+    [[ -f "$f" ]] || continue
+    stage=$(basename "$(dirname "$f")")
+    mkdir -p "$dst/stages/$stage" && cp "$f" "$dst/stages/$stage/"
+  done
 }
 
 for arm in $ARMS; do

@@ -17,9 +17,10 @@ from analysis.load import LoadError, load, load_rollouts
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["env.num_uavs=3", "chain.order=[1,0]", "chain.rounds=0", "chain.steps_per_stage=384", "ppo.num_envs=16",
         "ppo.num_steps_per_env=8", "chain.stage_eval_episodes=2", "eval.episodes=8", "eval.batch_size=8",
-        "env.max_steps=300", "eval.progress=false", "sim.compile=off", "sim.threads=1"]
+        "env.max_steps=300", "eval.progress=false", "sim.compile=off", "sim.threads=1", "chain.select_every=2"]
 """A chain of 2 stages x 3 PPO iterations on 3 UAVs, 8 evaluation episodes: the APF succeeds in most, in 300
-steps; a job takes about 10 s on one core."""
+steps; each stage scores its learner at iterations 0, 2 and 3 and keeps the best; a job takes about 10 s on one
+core."""
 
 
 # ---------------------------------------------------------------------------------------------- fixtures
@@ -132,6 +133,20 @@ def test_loader_finds_arms_seeds_groups_and_the_keys_that_differ(sweep):
     assert len(study.episodes) == 8 * 8 and len(study.unique_episodes()) == 8 * 5
     assert set(study.train["stage"]) == {0, 1} and {"R_obs", "R_pc", "R_fc", "R_vs"} <= set(study.train.columns)
 
+    # per stage: the quick evaluation (eval.json) and the selection scores (selection.json), read back as written
+    assert len(study.stage_evals) == 4 * 2 and set(study.stage_evals["uav"]) == {0, 1}
+    assert len(study.selection) == 4 * 2 * 3 and set(study.selection["iteration"]) == {0, 2, 3}
+    for _, job in study.job_table.iterrows():
+        for name in ("stage00_r0_uav1", "stage01_r0_uav0"):
+            record = json.loads((Path(job["path"]) / "stages" / name / "selection.json").read_text())
+            rows = study.selection[(study.selection["job"] == job["job"]) & (study.selection["stage_name"] == name)]
+            assert rows["success_rate"].tolist() == [r["success_rate"] for r in record["scores"]]
+            assert rows.loc[rows["kept"], "iteration"].tolist() == [record["best"]["iteration"]]
+            quick = json.loads((Path(job["path"]) / "stages" / name / "eval.json").read_text())
+            evals = study.stage_evals
+            row = evals[(evals["job"] == job["job"]) & (evals["stage_name"] == name)]
+            assert row["success_rate"].tolist() == [quick["success_rate"]] and row["episodes"].tolist() == [2]
+
 
 def test_report_numbers_equal_the_jobs_metrics_json(sweep, sweep_report):
     data = json.loads((sweep_report / "report.json").read_text())
@@ -163,8 +178,14 @@ def test_report_numbers_equal_the_jobs_metrics_json(sweep, sweep_report):
     html = (sweep_report / "report.html").read_text()
     assert "data:image/png;base64," in html and "src='figures/" not in html
     for name in ("training_0.png", "reward_terms_1.png", "collision_causes.png", "stability_trees.png",
-                 "first_to_lose.png", "stability_time.png"):
+                 "first_to_lose.png", "stability_time.png", "stage_quick_evals.png"):
         assert (sweep_report / "figures" / name).stat().st_size > 1000
+    study = load(sweep)  # the per-job selection table: later policies kept, of the stages that selected
+    for _, job in study.job_table.iterrows():
+        scores = study.selection[study.selection["job"] == job["job"]]
+        later = scores[scores["kept"] & (scores["iteration"] > 0)]["stage"].nunique()
+        head, tail = f"| {job['arm']} | {job['seed']} | 2 | ", f"| {later} of 2 | the same |"
+        assert any(line.startswith(head) and line.endswith(tail) for line in md.splitlines())
 
 
 def test_report_on_a_single_run_and_another_reference(sweep, tmp_path):
@@ -385,3 +406,27 @@ def test_a_start_from_the_same_seeds_run_of_another_arm_is_one_arm():
     jobs = [job(0, "results/A"), job(2, "results/A/seed2"), job(1, "results/A/seed1/"), job(0, "results/B")]
     assert assign_arms(jobs) == ["chain.init_run=results/A", "chain.init_run=results/B"]
     assert [j.arm for j in jobs][:3] == ["chain.init_run=results/A"] * 3
+
+
+def test_stage_tables_read_each_stage_dir_in_stage_order_and_mark_the_kept_score(tmp_path):
+    from analysis.load import stage_tables
+
+    def stage(name: str, quick: dict | None, scores: list[tuple[int, float]], best: int | None) -> None:
+        d = tmp_path / "stages" / name
+        d.mkdir(parents=True)
+        if quick is not None:
+            (d / "eval.json").write_text(json.dumps(quick))
+        if scores:
+            record = {"scores": [{"iteration": i, "success_rate": r} for i, r in scores],
+                      "best": None if best is None else {"iteration": best, "success_rate": dict(scores)[best]}}
+            (d / "selection.json").write_text(json.dumps(record))
+
+    stage("stage10_r1_all", {"success_rate": 0.8, "episodes": 200, "first_episode": 2000}, [(0, 0.7), (19, 0.8)], 19)
+    stage("stage2_r0_uav4", {"success_rate": 0.5, "episodes": 100}, [(0, 0.5), (19, 0.5)], 0)
+    stage("stage3_r0_uav1", None, [], None)  # a stage killed before its quick evaluation
+    (tmp_path / "stages" / "stage00_r0_uav1.tmp").mkdir()  # not a stage dir
+    evals, scores = stage_tables(tmp_path)
+    expected = [(2, 0, 4, 0), (10, 1, None, 2000)]
+    assert [(e["stage"], e["round"], e["uav"], e["first_episode"]) for e in evals] == expected
+    assert [(s["stage"], s["iteration"], s["kept"]) for s in scores] == [(2, 0, True), (2, 19, False), (10, 0, False),
+                                                                         (10, 19, True)]
