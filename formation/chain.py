@@ -430,7 +430,7 @@ class ChainTrainer:
         selection = None
         if cfg.chain.select_every > 0 and self.stage_eval is not None:
             selection = _Selection(stage_dir, learners, self.policies(), self.stage_eval, stage.index,
-                                   cfg.ppo.activation, self.policy_extras)
+                                   cfg.ppo.activation, self.policy_extras, cfg.chain.select_margin)
             if done_before == 0:
                 selection.score(runner, 0)  # the stage's start: the imitated actor or the previous round's policy
         if remaining > 0:
@@ -719,14 +719,16 @@ class _Selection:
     """``chain.select_every``: scores a stage's learner on the quick evaluation and restores the best actor.
 
     Each score flies the learner's mean action (in the slots of ``learners``) with the other UAVs' current
-    policies (or the APF) on the quick evaluation's training-split episodes; the first of equal scores wins.
+    policies (or the APF) on the quick evaluation's training-split episodes; a later score replaces the best only
+    when it beats it by more than ``margin`` (success rate), so the first of equal scores wins.
     The best actor's weights and every score are kept in the stage dir (``best_actor.pt``, ``selection.json``),
     so a resumed stage still knows them.
     """
 
     def __init__(self, stage_dir: Path, learners: list[int], others: dict[int, dict],
-                 evaluate: Callable[[dict[int, dict], int], dict], stage: int, activation: str, extras: dict):
-        self.dir, self.learners, self.evaluate, self.stage = stage_dir, learners, evaluate, stage
+                 evaluate: Callable[[dict[int, dict], int], dict], stage: int, activation: str, extras: dict,
+                 margin: float = 0.0):
+        self.dir, self.learners, self.evaluate, self.stage, self.margin = stage_dir, learners, evaluate, stage, margin
         self.activation, self.extras = activation, extras
         self.others = {u: p for u, p in others.items() if u not in learners}
         path = stage_dir / "selection.json"
@@ -740,7 +742,7 @@ class _Selection:
         success = metrics["success_rate"]
         self.record["scores"].append({"iteration": iteration, "success_rate": success})
         best = self.record["best"]
-        if best is None or success > best["success_rate"]:
+        if best is None or success - best["success_rate"] > self.margin + 1e-9:  # k/E rates: no float ties
             torch.save(runner.alg.actor.state_dict(), self.dir / "best_actor.pt")
             self.record["best"] = {"iteration": iteration, "success_rate": success}
         write_json(self.dir / "selection.json", self.record)

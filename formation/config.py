@@ -375,6 +375,9 @@ class ChainConfig:
     """Every K PPO iterations of a stage, and at its start, score the learner's policy on the quick evaluation
     (``stage_eval_episodes`` training-split episodes); the stage keeps the best-scoring one, not the last
     (ours; 0 = off, the paper's: the last)."""
+    select_margin: float = 0.0
+    """With ``select_every``: a later policy replaces the stage's best only when it scores more than this much
+    higher (success rate, e.g. 0.025 = 5 of 200 episodes; ours; 0: any higher score)."""
     hard_fraction: float = 0.0
     """Fraction of the training episodes drawn from the forests where the APF fails (ours; 0 = off, the paper's:
     every training episode fresh). The APF flies ``hard_screen`` training episodes first to find them."""
@@ -641,6 +644,8 @@ def validate_chain(chain: ChainConfig, num_uavs: int, prefix: str = "chain") -> 
                 "rollout_every", "select_every", "anchor_epochs"):
         if getattr(chain, key) < 0:
             raise ConfigError(f"{prefix}.{key}", f"must be zero or positive, got {getattr(chain, key)}")
+    if not 0 <= chain.select_margin < 1:
+        raise ConfigError(f"{prefix}.select_margin", f"must be in [0, 1), got {chain.select_margin}")
     if chain.select_every > 0 and chain.stage_eval_episodes == 0:
         raise ConfigError(f"{prefix}.select_every", "scores policies on the quick evaluation: needs "
                           f"{prefix}.stage_eval_episodes > 0")

@@ -86,6 +86,7 @@ def test_too_many_trees_for_the_rejection_rules():
     ("chain.order=[1,1]", "chain.order"),
     ("chain.mode=together", "chain.mode"),
     ("chain.rounds=-1", "chain.rounds"),
+    ("chain.select_margin=1.5", "chain.select_margin"),
     ("ppo.num_envs=0", "ppo.num_envs"),
     ("ppo.gamma=1.5", "ppo.gamma"),
     ("ppo.hidden_dims=[]", "ppo.hidden_dims"),

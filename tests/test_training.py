@@ -574,6 +574,26 @@ def test_selection_keeps_the_best_scoring_actor_of_a_stage_and_refines_from_it(t
     assert same(load_policy(tmp_path / "policies" / "uav1.pt"), refine[0][1])
 
 
+@pytest.mark.parametrize("margin, kept", [(0.0, 2), (0.65, 2), (0.7, 0)])
+def test_selection_margin_keeps_the_best_unless_a_later_score_beats_it_by_more(tmp_path, margin, kept):
+    """``chain.select_margin``: a later score replaces the best only when it is higher by more than the margin
+    (0.8 against a start of 0.1: kept at 0.65, not at 0.7, where it is higher by exactly the margin)."""
+    from formation.chain import ChainTrainer
+    from formation.config import ChainConfig
+
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=40), ppo=PPOConfig(num_envs=32, num_steps_per_env=8),
+                      chain=ChainConfig(order=[1], rounds=0, steps_per_stage=1024, stage_eval_episodes=4,
+                                        select_every=2, select_margin=margin))
+    scores = iter([0.1, 0.8, 0.3, 0.5])
+
+    def stage_eval(policies: dict[int, dict], stage: int) -> dict:
+        return {"success_rate": next(scores), "episodes": 4}
+
+    ChainTrainer(cfg, tmp_path, progress=False, stage_eval=stage_eval).run()
+    record = json.loads((tmp_path / "stages" / "stage00_r0_uav1" / "selection.json").read_text())
+    assert record["best"]["iteration"] == kept
+
+
 class _Counting:
     """A base controller that counts its calls and always asks for the same velocity."""
 

@@ -41,6 +41,9 @@ rollout_every: 0
 # score the learner on the quick evaluation every K PPO iterations and at the stage start; keep the best, count
 # (ours; 0 = off: the stage keeps its last policy, as the paper)
 select_every: 0
+# a later policy replaces the stage's best only when it scores more than this much higher, success rate (ours; 0:
+# any higher score)
+select_margin: 0.0
 # fraction of training episodes drawn from the forests where the APF fails, in [0, 1] (ours; 0 = off: every
 # training episode fresh, as the paper)
 hard_fraction: 0.0
