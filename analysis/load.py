@@ -37,8 +37,8 @@ from tqdm.auto import tqdm
 
 SEED_KEY = {"train": "seed", "evaluate": "eval.seed"}
 """The override that names a replicate, by job kind; every other differing override makes an arm."""
-NOT_AN_ARM = ("resume", "overwrite", "eval.progress", "run")
-"""Override keys that never define an arm (bookkeeping, or the run dir an evaluation reads)."""
+NOT_AN_ARM = ("resume", "overwrite", "eval.progress", "run", "sim.threads")
+"""Override keys that never define an arm (bookkeeping, the run dir an evaluation reads, the threads it ran on)."""
 SENSING_RADIUS = 1.5
 """Horizontal distance within which a tree counts as near a UAV, m (the observation's sensing radius)."""
 JOB_PARTS = ("eval", "stages", "policies", "export")

@@ -406,6 +406,9 @@ def test_a_start_from_the_same_seeds_run_of_another_arm_is_one_arm():
     jobs = [job(0, "results/A"), job(2, "results/A/seed2"), job(1, "results/A/seed1/"), job(0, "results/B")]
     assert assign_arms(jobs) == ["chain.init_run=results/A", "chain.init_run=results/B"]
     assert [j.arm for j in jobs][:3] == ["chain.init_run=results/A"] * 3
+    threads = [Job(f"t{s}", Path("."), "train", {}, ["experiment=ours", f"seed={s}", *extra], s, None)
+               for s, extra in ((0, ["sim.threads=1"]), (2, []))]  # the threads a job ran on make no arm
+    assert assign_arms(threads) == ["run"] and threads[0].arm == threads[1].arm  # one arm: nothing else differs
 
 
 def test_stage_tables_read_each_stage_dir_in_stage_order_and_mark_the_kept_score(tmp_path):
