@@ -83,26 +83,22 @@ def chain_stages(train: pd.DataFrame, column: str = "mean_reward") -> Figure:
     return fig
 
 
-def stage_quick_evals(stage_evals: pd.DataFrame, selection: pd.DataFrame) -> Figure:
+def stage_quick_evals(stage_evals: pd.DataFrame) -> Figure:
     """The quick evaluation after each stage (``Study.stage_evals``), one line per job (colour: arm, line style:
-    seed); a filled marker where ``chain.select_every`` kept a later policy than the stage's start
-    (``Study.selection``), an open one where the stage kept its start or did not select."""
+    seed); a filled marker where ``chain.select_every`` kept a later policy than the stage's start, an open one
+    where the stage kept its start or did not select."""
     fig, ax = plt.subplots(figsize=(9, 3.6), layout="constrained")
-    later = set()
-    if not selection.empty:
-        kept = selection[selection["kept"] & (selection["iteration"] > 0)]
-        later = set(zip(kept["job"], kept["stage"], strict=True))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     styles = ("-", "--", ":", "-.")
     arms = list(dict.fromkeys(stage_evals["arm"]))
-    for i, ((job, arm, seed), rows) in enumerate(stage_evals.groupby(["job", "arm", "seed"], sort=False,
-                                                                     dropna=False)):
+    for i, ((_, arm, seed), rows) in enumerate(stage_evals.groupby(["job", "arm", "seed"], sort=False,
+                                                                   dropna=False)):
         rows = rows.sort_values("stage")
         color, style = colors[arms.index(arm) % len(colors)], styles[i % len(styles)]
         ax.plot(rows["stage"], rows["success_rate"], linestyle=style, color=color, label=f"{arm} (seed {seed})")
-        filled = [(job, s) in later for s in rows["stage"]]
+        later = rows["kept_iteration"].fillna(0) > 0
         ax.scatter(rows["stage"], rows["success_rate"], color=color, s=18,
-                   facecolors=[color if f else "none" for f in filled])
+                   facecolors=[color if f else "none" for f in later])
     ax.set_xlabel("stage")
     ax.set_ylabel("quick evaluation success")
     ax.set_ylim(0, 1.02)

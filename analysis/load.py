@@ -234,22 +234,24 @@ METRIC_COLUMNS = ("success_rate", "path_cost_mean", "stability_mean", "steps_mea
 
 def stage_tables(path: Path) -> tuple[list[dict], list[dict]]:
     """The quick evaluations and selection scores of one training job's stages, in stage order: one row per
-    stage (``success_rate``, ``episodes``, ``first_episode``) and one per score (``iteration``, ``success_rate``,
+    stage (``success_rate``, ``episodes``, ``first_episode``, ``kept_iteration``: the iteration of the policy
+    selection kept, 0 its start, None without selection) and one per score (``iteration``, ``success_rate``,
     ``kept``: the score of the policy the stage kept). ``uav`` is None where every UAV learns."""
     evals, scores = [], []
     dirs = [(m, d) for d in (path / "stages").glob("stage*") if (m := STAGE_DIR.match(d.name)) and d.is_dir()]
     for m, d in sorted(dirs, key=lambda x: int(x[0].group(1))):
         stage = {"stage": int(m.group(1)), "round": int(m.group(2)),
                  "uav": int(m.group(3)) if m.group(3) is not None else None, "stage_name": d.name}
-        if (d / "eval.json").exists():
-            quick = read_json(d / "eval.json")
-            evals.append(stage | {"success_rate": quick.get("success_rate"), "episodes": quick.get("episodes"),
-                                  "first_episode": quick.get("first_episode", 0)})
+        best = None
         if (d / "selection.json").exists():
             record = read_json(d / "selection.json")
             best = (record.get("best") or {}).get("iteration")
             scores += [stage | {"iteration": r["iteration"], "success_rate": r["success_rate"],
                                 "kept": r["iteration"] == best} for r in record.get("scores", [])]
+        if (d / "eval.json").exists():
+            quick = read_json(d / "eval.json")
+            evals.append(stage | {"success_rate": quick.get("success_rate"), "episodes": quick.get("episodes"),
+                                  "first_episode": quick.get("first_episode", 0), "kept_iteration": best})
     return evals, scores
 
 
@@ -294,7 +296,7 @@ class Study:
     """One row per PPO iteration (train.jsonl): stage, uav, round, learner steps, reward and its terms, rates."""
     stage_evals: pd.DataFrame
     """One row per stage with a quick evaluation (stages/<stage>/eval.json): stage, round, uav, stage_name,
-    success_rate, episodes, first_episode."""
+    success_rate, episodes, first_episode, kept_iteration (selection's kept iteration; None without selection)."""
     selection: pd.DataFrame
     """One row per selection score (stages/<stage>/selection.json): stage, round, uav, stage_name, iteration,
     success_rate, kept."""
@@ -404,7 +406,8 @@ def load(root: str | Path, progress: bool = False) -> Study:
     if not train.empty:
         train["stage_label"] = [f"stage {s}: UAV {u}, round {r}"
                                 for s, u, r in zip(train["stage"], train["uav"], train["round"], strict=True)]
-    stage_evals = pd.DataFrame(stage_rows, columns=[*STAGE_COLUMNS, "success_rate", "episodes", "first_episode"])
+    stage_evals = pd.DataFrame(stage_rows, columns=[*STAGE_COLUMNS, "success_rate", "episodes", "first_episode",
+                                                    "kept_iteration"])
     selection = pd.DataFrame(selection_rows, columns=[*STAGE_COLUMNS, "iteration", "success_rate", "kept"])
     return Study(root, jobs, arms, pd.DataFrame(job_rows), metrics, episodes, train, stage_evals, selection,
                  differing_keys(jobs), groups)

@@ -283,19 +283,18 @@ def _training_section(doc: Document, study: Study, fig_dir: Path) -> None:
 
 def _stage_eval_section(doc: Document, study: Study, fig_dir: Path) -> None:
     """The quick evaluations after each stage and, where the runs selected, how often a stage kept a later policy."""
-    evals, selection = study.stage_evals, study.selection
+    evals = study.stage_evals
     if evals.empty:
         return
-    _save(figures.stage_quick_evals(evals, selection), fig_dir / "stage_quick_evals.png")
+    _save(figures.stage_quick_evals(evals), fig_dir / "stage_quick_evals.png")
     doc.img("stage_quick_evals.png", "quick evaluation after each stage (training split), one line per job; filled "
                                      "markers: the stage kept a later policy than its start (`chain.select_every`)")
     rows = []
-    for (job, arm, seed), frame in evals.groupby(["job", "arm", "seed"], sort=False, dropna=False):
-        scored = selection[selection["job"] == job]
-        kept_later = scored[scored["kept"] & (scored["iteration"] > 0)]["stage"].nunique()
+    for (_, arm, seed), frame in evals.groupby(["job", "arm", "seed"], sort=False, dropna=False):
+        kept = frame["kept_iteration"].dropna()
         rows.append([arm, str(seed), str(len(frame)), fmt(frame["success_rate"].iloc[0], "%"),
                      fmt(frame["success_rate"].iloc[-1], "%"),
-                     f"{kept_later} of {scored['stage'].nunique()}" if not scored.empty else "-",
+                     f"{int((kept > 0).sum())} of {len(kept)}" if len(kept) else "-",
                      "own" if frame["first_episode"].nunique() > 1 else "the same"])
     doc.table(["arm", "seed", "stages", "quick eval, first stage", "last stage", "stages that kept a later policy",
                "episodes per stage"], rows)

@@ -146,6 +146,7 @@ def test_loader_finds_arms_seeds_groups_and_the_keys_that_differ(sweep):
             evals = study.stage_evals
             row = evals[(evals["job"] == job["job"]) & (evals["stage_name"] == name)]
             assert row["success_rate"].tolist() == [quick["success_rate"]] and row["episodes"].tolist() == [2]
+            assert row["kept_iteration"].tolist() == [record["best"]["iteration"]]
 
 
 def test_report_numbers_equal_the_jobs_metrics_json(sweep, sweep_report):
@@ -429,7 +430,7 @@ def test_stage_tables_read_each_stage_dir_in_stage_order_and_mark_the_kept_score
     stage("stage3_r0_uav1", None, [], None)  # a stage killed before its quick evaluation
     (tmp_path / "stages" / "stage00_r0_uav1.tmp").mkdir()  # not a stage dir
     evals, scores = stage_tables(tmp_path)
-    expected = [(2, 0, 4, 0), (10, 1, None, 2000)]
-    assert [(e["stage"], e["round"], e["uav"], e["first_episode"]) for e in evals] == expected
+    expected = [(2, 0, 4, 0, 0), (10, 1, None, 2000, 19)]
+    assert [(e["stage"], e["round"], e["uav"], e["first_episode"], e["kept_iteration"]) for e in evals] == expected
     assert [(s["stage"], s["iteration"], s["kept"]) for s in scores] == [(2, 0, True), (2, 19, False), (10, 0, False),
                                                                          (10, 19, True)]
