@@ -12,7 +12,8 @@ defaults:
 
 # who flies every UAV: apf (the baseline), ppo (a trained run's policies, needs run=) or hover
 controller: apf
-# a finished training run dir whose policies controller=ppo flies (path)
+# a finished training run dir (path): controller=ppo flies its policies, controller=apf its task and APF
+# (the APF the run's own evaluation flew); null: the APF on this config's env
 run: null
 # allow writing into a hydra.run.dir that already holds results (they are replaced) (ours)
 overwrite: false

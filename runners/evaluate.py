@@ -61,16 +61,16 @@ def _trained_uavs(run_dir: Path, num_uavs: int) -> list[int]:
     return list(range(num_uavs)) if -1 in uavs else sorted(uavs)
 
 
-def run_env(run_dir: Path, cfg: Config, overrides: list[str]) -> Config:
+def run_env(run_dir: Path, cfg: Config, overrides: list[str], apf: bool = False) -> Config:
     """``cfg`` with the run's own env group (the task its policies learned), then the command line's env.* keys;
-    for residual policies (``ppo.residual=apf``) the run's apf group too (the controller they correct), then the
-    command line's apf.* keys."""
+    for residual policies (``ppo.residual=apf``), or with ``apf`` (the APF the run was compared with), the run's
+    apf group too, then the command line's apf.* keys."""
     path = run_dir / "config.yaml"
     if not path.exists():
         raise ConfigError("run", f"{run_dir} has no config.yaml: not a training run dir")
     saved = OmegaConf.load(path)
     groups = [("env", EnvConfig)]
-    if OmegaConf.select(saved, "ppo.residual", default="none") != "none":
+    if apf or OmegaConf.select(saved, "ppo.residual", default="none") != "none":
         groups.append(("apf", APFConfig))
     for name, schema in groups:
         group = OmegaConf.merge(OmegaConf.structured(schema), saved[name])
@@ -161,7 +161,8 @@ def task(dcfg: DictConfig) -> dict:
         if cfg.controller == "ppo":
             if run_dir is None:
                 raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
-            cfg = run_env(run_dir, cfg, list(HydraConfig.get().overrides.task))
+        if run_dir is not None and cfg.controller in ("ppo", "apf"):
+            cfg = run_env(run_dir, cfg, list(HydraConfig.get().overrides.task), apf=cfg.controller == "apf")
         factory_check = pilots_for(cfg, cfg.controller, run_dir)  # fails early on a bad run dir
         del factory_check
     except ConfigError as err:
@@ -182,7 +183,10 @@ def task(dcfg: DictConfig) -> dict:
 
 
 def precheck_run(cfg: Config) -> None:
-    """Before Hydra starts: controller=ppo needs a run dir with a config and every policy."""
+    """Before Hydra starts: controller=ppo needs a run dir with a config and every policy; controller=apf with a
+    run dir flies that run's task and APF, so the dir needs its config."""
+    if cfg.controller == "apf" and cfg.run:
+        run_env(Path(cfg.run), cfg, [], apf=True)
     if cfg.controller != "ppo":
         return
     if not cfg.run:

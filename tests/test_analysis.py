@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -249,6 +251,49 @@ def test_no_runs_or_a_truncated_file_is_one_line_and_exit_2(sweep, tmp_path, cap
     with pytest.raises(LoadError, match="truncated or unreadable MCAP"):
         (tmp_path / "bad.mcap").write_bytes((cut / "eval" / "apf" / "rollouts.mcap").read_bytes()[:500])
         load_rollouts(tmp_path / "bad.mcap")
+
+
+def test_the_apf_on_a_runs_task_is_the_apf_its_own_evaluation_flew(sweep, tmp_path):
+    """``controller=apf run=DIR`` flies the run's env (3 UAVs here, not the default 9) and APF: on the run's own
+    episodes it gives the run's APF evaluation, episode for episode."""
+    proc = subprocess.run([sys.executable, str(ROOT / "runners" / "evaluate.py"), "controller=apf",
+                           f"run={sweep / '0'}", "eval.episodes=8", "eval.batch_size=8", "eval.progress=false",
+                           "sim.compile=off", "sim.threads=1", f"hydra.run.dir={tmp_path / 'apf'}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert ((tmp_path / "apf" / "episodes.jsonl").read_text()
+            == (sweep / "0" / "eval" / "apf" / "episodes.jsonl").read_text())
+
+
+def test_confirm_flies_the_committed_arms_on_fresh_episodes_for_the_report(sweep, tmp_path):
+    """``results/confirm.sh`` on a results/-like folder (arm/, arm/seed1/) made from the sweep: every job's PPO and
+    APF fly eval seed 3, the APF once for the one task, and the report reads the folder as two arms beside one
+    APF. An arm it does not hold stops with one line and exit code 2."""
+    src, out = tmp_path / "results", tmp_path / "confirm"
+    for job in sorted(p for p in sweep.iterdir() if (p / "run.json").exists()):
+        meta = json.loads((job / "run.json").read_text())
+        arm = next(o.split("=", 1)[1] for o in meta["overrides"] if o.startswith("experiment="))
+        dst = src / arm if meta["seed"] == 0 else src / arm / f"seed{meta['seed']}"
+        shutil.copytree(job, dst, dirs_exist_ok=True)
+    env = {**os.environ, "PY": sys.executable, "SRC": str(src), "OUT": str(out), "RUNS": str(tmp_path / "runs"),
+           "ARMS": "paper no_heuristic", "SEEDS": "0 1", "EPISODES": "4",
+           "ARGS": "eval.batch_size=4 sim.compile=off sim.threads=1"}
+    proc = subprocess.run(["bash", str(ROOT / "results" / "confirm.sh")], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    jobs = sorted(out.glob("**/run.json"))
+    assert len(jobs) == 4 and len(list((tmp_path / "runs").glob("apf_*"))) == 1
+    for job in jobs:
+        for controller in ("ppo", "apf"):
+            m = json.loads((job.parent / "eval" / controller / "metrics.json").read_text())
+            assert (m["seed"], m["episodes"], m["split"], m["controller"]) == (3, 4, "eval", controller)
+    data = json.loads((out / "report" / "report.json").read_text())
+    assert data["groups"] == ["PPO experiment=no_heuristic", "PPO experiment=paper", "APF"]  # folders in path order
+    apf = next(r for r in data["summary"] if r["group"] == "APF")
+    assert apf["episodes"] == 4 and apf["seeds"] == 1
+    bad = subprocess.run(["bash", str(ROOT / "results" / "confirm.sh")], cwd=ROOT, env={**env, "ARMS": "nothing"},
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [f"error: unknown arm nothing (no {src}/nothing)"]
 
 
 # ---------------------------------------------------------------------------------------------- units
