@@ -106,6 +106,26 @@ def stage_quick_evals(stage_evals: pd.DataFrame) -> Figure:
     return fig
 
 
+def replication(table: pd.DataFrame) -> Figure:
+    """Each evaluation's success on the other episodes (x) and on these (y), 95% Wilson bars on both, one colour
+    per ``name`` (an arm's folder, or the APF); on the diagonal where the figure held (``stats.replication``)."""
+    fig, ax = plt.subplots(figsize=(10, 5.6), layout="constrained")
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (name, rows) in enumerate(table.groupby("name", sort=False)):
+        color = "black" if rows["controller"].iloc[0] != "ppo" else colors[i % len(colors)]
+        x, y = rows["other_success"], rows["success"]
+        ax.errorbar(x, y, xerr=[x - rows["other_success_lo"], rows["other_success_hi"] - x],
+                    yerr=[y - rows["success_lo"], rows["success_hi"] - y],
+                    fmt="o" if color != "black" else "s", color=color, ms=4, lw=0.8, capsize=2, label=name)
+    lo = min(table["other_success_lo"].min(), table["success_lo"].min(), 1.0)
+    ax.plot([lo, 1], [lo, 1], color="grey", lw=0.8, ls="--")
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"success, eval seed {_values(table['other_eval_seed'])}")
+    ax.set_ylabel(f"success, eval seed {_values(table['eval_seed'])}")
+    _legend(fig, ax)
+    return fig
+
+
 def collision_causes(summary: pd.DataFrame) -> Figure:
     """Share of episodes per outcome (success, each collision cause, time-out) per group, stacked bars."""
     fig, ax = plt.subplots(figsize=(8, 0.55 * len(summary) + 1.4), layout="constrained")
@@ -204,6 +224,10 @@ def screenshot(rrd_dir: Path, out: Path, timeout: float = 90) -> str | None:
         lines = [ln for ln in (proc.stderr or proc.stdout).strip().splitlines() if ln.strip()]
         return f"the renderer failed: {lines[-1] if lines else f'exit code {proc.returncode}'}"
     return None
+
+
+def _values(column: pd.Series) -> str:
+    return ", ".join(str(v) for v in dict.fromkeys(column))
 
 
 def _legend(fig: Figure, ax) -> None:

@@ -359,10 +359,14 @@ def _group_labels(metrics: pd.DataFrame, arms: list[str]) -> pd.DataFrame:
     return metrics
 
 
-def load(root: str | Path, progress: bool = False) -> Study:
-    """Load every job at or below ``root``; LoadError when there is none or a file is truncated."""
+def load(root: str | Path, progress: bool = False, only: list[str] | None = None) -> Study:
+    """Load every job at or below ``root`` (with ``only``, below those of its folders that exist: jobs keep their
+    names relative to ``root``); LoadError when there is none or a file is truncated."""
     root = Path(root)
-    dirs = find_job_dirs(root)
+    if only is None:
+        dirs = find_job_dirs(root)
+    else:
+        dirs = sorted({d for top in only if (root / top).is_dir() for d in find_job_dirs(root / top)}, key=_natural)
     if not dirs:
         raise LoadError(f"{root}: holds no runs (no run.json, nor metrics.json with config.yaml, at or below it)")
     jobs = [load_job(d, root) for d in dirs]
@@ -433,11 +437,15 @@ def default_reference(study: Study) -> str:
 
 def resolve_group(study: Study, name: str) -> str:
     """A group label from a user's ``--reference``: a group label (``APF``, ``PPO experiment=paper``), an arm
-    label (``experiment=paper``) or an arm's value (``paper``); case does not matter."""
+    label (``experiment=paper``), an arm's value (``paper``) or, for a trained policy, the top folder of its jobs
+    (``chain_best`` in results/); case does not matter."""
     wanted = name.strip().lower()
     for group in study.groups:
-        arm = study.metrics.loc[study.metrics["group"] == group, "arm"].iloc[0]
+        rows = study.metrics[study.metrics["group"] == group]
+        arm = rows["arm"].iloc[0]
         names = {group, arm, *(o.split("=", 1)[-1] for o in arm.split(" "))}
+        if (rows["controller"] == "ppo").all():
+            names |= {job.split("/")[0] for job in rows["job"]} - {"."}
         if wanted in {n.lower() for n in names}:
             return group
     raise LoadError(f"--reference {name!r}: no such arm; groups: {', '.join(study.groups)}")

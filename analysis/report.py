@@ -8,6 +8,8 @@ beside them); every job's own metrics.json; the ablation comparison against the 
 difference and its interval); collision causes; training curves per stage and per reward term; the
 stability score per episode, and from the rollout recordings (where present) over time per UAV, against
 the trees near and which slot loses formation first; a 3D still per group from its recording.
+With ``--against OTHER`` (the same jobs evaluated on other episodes, e.g. ``results/confirm/eval_seed3`` against
+``results``): each evaluation's success on both, per job and over seeds, and a figure of one against the other.
 ``report.json`` holds the same tables for scripts. Exit code 2 with one line on a dir that holds no run or
 on a truncated file.
 """
@@ -193,7 +195,7 @@ def comparison_rows(table: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
 
 
 def build(study: Study, out: Path, reference: str | None = None, max_episodes: int = 50,
-          stills: bool = True) -> Document:
+          stills: bool = True, against: Study | None = None) -> Document:
     """Compute every table and figure of the report into ``out/figures``; return the document."""
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -248,6 +250,7 @@ def build(study: Study, out: Path, reference: str | None = None, max_episodes: i
               [[r["group"], fmt(r["success"], "%"), *(fmt(r[c], "%") for c in causes), fmt(r["timeout"], "%")]
                for _, r in summary.iterrows()])
 
+    replication = _against_section(doc, study, against, fig_dir) if against is not None else None
     _training_section(doc, study, fig_dir)
     _stability_section(doc, study, fig_dir, max_episodes)
     _stills_section(doc, study, fig_dir, stills)
@@ -255,8 +258,42 @@ def build(study: Study, out: Path, reference: str | None = None, max_episodes: i
     report = {"source": str(study.root), "reference": ref, "arms": study.arms, "groups": study.groups,
               "differing": study.differing, "summary": _records(summary), "comparison": _records(comparison),
               "jobs": _records(study.metrics.drop(columns=["digest"]))}
+    if replication is not None:
+        report["against"] = {"source": str(against.root), "replication": _records(replication)}
     (out / "report.json").write_text(json.dumps(report, indent=1, default=str) + "\n")
     return doc
+
+
+def _against_section(doc: Document, study: Study, against: Study, fig_dir: Path) -> pd.DataFrame:
+    """Each evaluation beside the same job's evaluation under ``--against`` (other episodes): per job, and per group
+    the mean over seeds on both with its t interval."""
+    table = stats.replication(study, against)
+    doc.h(f"The same jobs on other episodes: against `{against.root}`")
+    if table.empty:
+        doc.p(f"No evaluation here has a counterpart under `{against.root}` (jobs are matched by their path).")
+        return table
+    _save(figures.replication(table), fig_dir / "replication.png")
+    doc.img("replication.png", "each evaluation's success on the other episodes (x) and on these (y), 95% Wilson")
+    doc.table(["job", "controller", "seed", "other episodes", "these episodes", "change"],
+              [[r["job"] if r["controller"] == "ppo" else r["group"], r["controller"], str(r["seed"]),
+                fmt_ci(r["other_success"], r["other_success_lo"], r["other_success_hi"], "%"),
+                fmt_ci(r["success"], r["success_lo"], r["success_hi"], "%"), f"{100 * r['change']:+.1f}"]
+               for _, r in table.iterrows()])
+    rows = []
+    for _, frame in table.groupby("group", sort=False):
+        if len(frame) < 2:
+            continue
+        old, new = stats.t_interval(frame["other_success"]), stats.t_interval(frame["success"])
+        rows.append([frame["name"].iloc[0], str(len(frame)), fmt_ci(*old, "%"), fmt_ci(*new, "%"),
+                     f"{100 * (new[0] - old[0]):+.1f}"])
+    if rows:
+        doc.table(["arm (folder)", "seeds", "other episodes: mean over seeds", "these episodes: mean over seeds",
+                   "change"], rows)
+    seeds = ", ".join(str(s) for s in dict.fromkeys(table["other_eval_seed"]))
+    doc.p(f"Other episodes: eval seed {seeds} under `{against.root}`; jobs matched by their path below each root. "
+          f"Largest change of one evaluation: {100 * table['change'].abs().max():.1f} points. Intervals: Wilson per "
+          "evaluation, Student t over training seeds.")
+    return table
 
 
 def _training_section(doc: Document, study: Study, fig_dir: Path) -> None:
@@ -365,6 +402,12 @@ def write(study: Study, out: Path, **kwargs) -> Path:
     return out / "report.md"
 
 
+def _load_matching(study: Study, root: Path) -> Study:
+    """The jobs under ``root`` in the top folders of ``study``'s jobs (results/ holds far more than a confirmation)."""
+    tops = sorted({job.name.split("/")[0] for job in study.jobs})
+    return load(root, only=None if "." in tops else tops)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m analysis.report", description=__doc__.splitlines()[0])
     parser.add_argument("dir", type=Path, help="a run dir, an evaluation dir or a multirun dir")
@@ -374,11 +417,15 @@ def main(argv: list[str] | None = None) -> int:
                              "else the first)")
     parser.add_argument("--max-episodes", type=int, default=50, help="recorded episodes read per evaluation")
     parser.add_argument("--no-stills", action="store_true", help="skip the 3D stills")
+    parser.add_argument("--against", type=Path, default=None,
+                        help="the same jobs evaluated on other episodes (e.g. results/ for results/confirm/eval_seed3):"
+                             " a section with each evaluation's success on both")
     args = parser.parse_args(argv)
     try:
         study = load(args.dir, progress=True)
+        against = _load_matching(study, args.against) if args.against else None
         path = write(study, args.out or args.dir / "report", reference=args.reference,
-                     max_episodes=args.max_episodes, stills=not args.no_stills)
+                     max_episodes=args.max_episodes, stills=not args.no_stills, against=against)
     except LoadError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT

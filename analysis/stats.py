@@ -15,6 +15,7 @@ Welch t interval (a one-sample t interval where one side has a single seed).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -191,6 +192,36 @@ def compare(study: Study, reference: str, confidence: float = 0.95) -> pd.DataFr
                          "diff": d, "lo": lo, "hi": hi, "method": "Welch t over successful episodes"}
                         | _seed_diff(ev[f"{key}_mean"], ref_ev[f"{key}_mean"], confidence))
     return pd.DataFrame(rows)
+
+
+def replication(study: Study, other: Study, confidence: float = 0.95) -> pd.DataFrame:
+    """Each evaluation of ``study`` beside the same job's same controller in ``other`` (the same jobs evaluated on
+    other episodes, e.g. ``results/confirm.sh``'s against ``results/``), matched by the job's path below each root:
+    one row per matched evaluation with ``success`` and its Wilson ``success_lo``/``_hi``, the same for the other
+    (``other_success``, ...), ``change`` (success - other_success), both evaluation seeds and ``name`` (the job's
+    first path component: the arm's folder). Evaluations counted once (``Study.evaluations``); unmatched ones are
+    left out."""
+    theirs = {(Path(d).relative_to(other.root).as_posix()): m
+              for d, m in zip(other.metrics["eval_dir"], other.metrics.to_dict("records"), strict=True)}
+    rows = []
+    for m in study.evaluations().to_dict("records"):
+        key = Path(m["eval_dir"]).relative_to(study.root).as_posix()
+        o = theirs.get(key)
+        if o is None:
+            continue
+        row = {k: m[k] for k in ("job", "arm", "group", "seed", "controller", "eval_seed")}
+        row["name"] = m["job"].split("/")[0] if m["controller"] == "ppo" else m["group"]
+        row["other_eval_seed"] = o["eval_seed"]
+        for prefix, src in (("", m), ("other_", o)):
+            n = int(src["episodes"])
+            wins = round(src["success_rate"] * n)
+            row[f"{prefix}success"] = wins / n
+            row[f"{prefix}success_lo"], row[f"{prefix}success_hi"] = wilson(wins, n, confidence)
+        row["change"] = row["success"] - row["other_success"]
+        rows.append(row)
+    columns = ["job", "arm", "group", "name", "seed", "controller", "eval_seed", "other_eval_seed", "success",
+               "success_lo", "success_hi", "other_success", "other_success_lo", "other_success_hi", "change"]
+    return pd.DataFrame(rows, columns=columns)
 
 
 def _seed_diff(a: pd.Series, b: pd.Series, confidence: float) -> dict:

@@ -24,7 +24,9 @@ ARMS=${ARMS:-"ours_shared_dagger_own_gru_rounds6_no_ppo ours_shared_dagger_own_g
   ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200_margin ours_shared_dagger_own_gru_no_ppo
   ours_shared_dagger_escape_select ours_residual"}
 SEEDS=${SEEDS:-0 1 2}
-REFERENCE=${REFERENCE:-ours_shared_dagger_own_gru_rounds6_no_ppo}
+# shellcheck disable=SC2086
+first=$(set -- $ARMS; echo "$1")
+REFERENCE=${REFERENCE:-$first}      # the report's comparisons are against this arm (default: the first, a start)
 
 done_for() {  # metrics.json holds these episodes
   [[ -f "$1" ]] && $PY -c "import json, sys
@@ -67,4 +69,4 @@ done
 [[ $jobs -gt 0 ]] || { echo "error: no committed seed of $ARMS among seeds $SEEDS" >&2; exit 2; }
 [[ "${REPORT:-1}" == 0 ]] && exit 0
 echo "== report"
-$PY -m analysis.report "$OUT" --out "$OUT/report" --no-stills
+$PY -m analysis.report "$OUT" --out "$OUT/report" --no-stills --reference "$REFERENCE" --against "$SRC"

@@ -272,11 +272,11 @@ def test_confirm_flies_the_committed_arms_on_fresh_episodes_for_the_report(sweep
     src, out = tmp_path / "results", tmp_path / "confirm"
     for job in sorted(p for p in sweep.iterdir() if (p / "run.json").exists()):
         meta = json.loads((job / "run.json").read_text())
-        arm = next(o.split("=", 1)[1] for o in meta["overrides"] if o.startswith("experiment="))
+        arm = "chain_" + next(o.split("=", 1)[1] for o in meta["overrides"] if o.startswith("experiment="))
         dst = src / arm if meta["seed"] == 0 else src / arm / f"seed{meta['seed']}"
         shutil.copytree(job, dst, dirs_exist_ok=True)
     env = {**os.environ, "PY": sys.executable, "SRC": str(src), "OUT": str(out), "RUNS": str(tmp_path / "runs"),
-           "ARMS": "paper no_heuristic", "SEEDS": "0 1", "EPISODES": "4",
+           "ARMS": "chain_paper chain_no_heuristic", "SEEDS": "0 1", "EPISODES": "4",
            "ARGS": "eval.batch_size=4 sim.compile=off sim.threads=1"}
     proc = subprocess.run(["bash", str(ROOT / "results" / "confirm.sh")], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=600)
@@ -289,11 +289,24 @@ def test_confirm_flies_the_committed_arms_on_fresh_episodes_for_the_report(sweep
             assert (m["seed"], m["episodes"], m["split"], m["controller"]) == (3, 4, "eval", controller)
     data = json.loads((out / "report" / "report.json").read_text())
     assert data["groups"] == ["PPO experiment=no_heuristic", "PPO experiment=paper", "APF"]  # folders in path order
+    assert data["reference"] == "PPO experiment=paper"  # the first arm, named by its folder
     apf = next(r for r in data["summary"] if r["group"] == "APF")
     assert apf["episodes"] == 4 and apf["seeds"] == 1
+    rows = data["against"]["replication"]  # each evaluation beside the same job's on the sweep's episodes
+    assert len(rows) == 5 and {r["controller"] for r in rows} == {"ppo", "apf"}
+    for r in rows:
+        job = r["job"] if r["controller"] == "ppo" else next(x["job"] for x in rows if x["controller"] == "apf")
+        new = json.loads((out / job / "eval" / r["controller"] / "metrics.json").read_text())
+        old = json.loads((src / job / "eval" / r["controller"] / "metrics.json").read_text())
+        assert (r["eval_seed"], r["other_eval_seed"]) == (3, old["seed"]) and old["seed"] != 3
+        assert same(r["success"], new["success_rate"]) and same(r["other_success"], old["success_rate"])
+        assert same(r["change"], new["success_rate"] - old["success_rate"])
     bad = subprocess.run(["bash", str(ROOT / "results" / "confirm.sh")], cwd=ROOT, env={**env, "ARMS": "nothing"},
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [f"error: unknown arm nothing (no {src}/nothing)"]
+    again = [str(out), "--out", str(tmp_path / "r2"), "--no-stills", "--reference", "chain_no_heuristic"]
+    assert report.main(again) == 0
+    assert json.loads((tmp_path / "r2" / "report.json").read_text())["reference"] == "PPO experiment=no_heuristic"
 
 
 # ---------------------------------------------------------------------------------------------- units
