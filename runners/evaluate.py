@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 from hydra.core.hydra_config import HydraConfig
@@ -172,14 +173,22 @@ def task(dcfg: DictConfig) -> dict:
     if held and not cfg.overwrite:
         common.fail(f"{out_dir} already holds results ({held[0]}): pass overwrite=true to replace them, or give "
                     "another hydra.run.dir=")
-    rows, metrics = evaluate(cfg, cfg.controller, run_dir, out_dir, OmegaConf.to_yaml(dcfg, resolve=True))
+    flown = flown_config(dcfg, cfg)
+    rows, metrics = evaluate(cfg, cfg.controller, run_dir, out_dir, flown)
     metrics["git_commit"] = common.git_commit()
     write_results(out_dir, rows, metrics)
     tmp = out_dir / "config.yaml.tmp"
-    tmp.write_text(OmegaConf.to_yaml(dcfg, resolve=True))
+    tmp.write_text(flown)
     os.replace(tmp, out_dir / "config.yaml")
     print(format_table(metrics, f"{cfg.controller} on {cfg.eval.episodes} episodes -> {out_dir}"))
     return metrics
+
+
+def flown_config(dcfg: DictConfig, cfg: Config) -> str:
+    """The resolved config as YAML with the env and apf groups that flew (a run's own, with ``run=``)."""
+    flown = OmegaConf.to_container(dcfg, resolve=True)
+    flown["env"], flown["apf"] = asdict(cfg.env), asdict(cfg.apf)
+    return OmegaConf.to_yaml(flown)
 
 
 def precheck_run(cfg: Config) -> None:

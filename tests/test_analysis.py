@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from analysis import report, stats
 from analysis.load import LoadError, load, load_rollouts
@@ -255,7 +256,7 @@ def test_no_runs_or_a_truncated_file_is_one_line_and_exit_2(sweep, tmp_path, cap
 
 def test_the_apf_on_a_runs_task_is_the_apf_its_own_evaluation_flew(sweep, tmp_path):
     """``controller=apf run=DIR`` flies the run's env (3 UAVs here, not the default 9) and APF: on the run's own
-    episodes it gives the run's APF evaluation, episode for episode."""
+    episodes it gives the run's APF evaluation, episode for episode, and its config.yaml says so."""
     proc = subprocess.run([sys.executable, str(ROOT / "runners" / "evaluate.py"), "controller=apf",
                            f"run={sweep / '0'}", "eval.episodes=8", "eval.batch_size=8", "eval.progress=false",
                            "sim.compile=off", "sim.threads=1", f"hydra.run.dir={tmp_path / 'apf'}"],
@@ -263,6 +264,8 @@ def test_the_apf_on_a_runs_task_is_the_apf_its_own_evaluation_flew(sweep, tmp_pa
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert ((tmp_path / "apf" / "episodes.jsonl").read_text()
             == (sweep / "0" / "eval" / "apf" / "episodes.jsonl").read_text())
+    flown = yaml.safe_load((tmp_path / "apf" / "config.yaml").read_text())  # the config records the env that flew
+    assert flown["env"] == yaml.safe_load((sweep / "0" / "config.yaml").read_text())["env"]
 
 
 def test_confirm_flies_the_committed_arms_on_fresh_episodes_for_the_report(sweep, tmp_path):
