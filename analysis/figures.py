@@ -120,8 +120,8 @@ def replication(table: pd.DataFrame) -> Figure:
     lo = min(table["other_success_lo"].min(), table["success_lo"].min(), 1.0)
     ax.plot([lo, 1], [lo, 1], color="grey", lw=0.8, ls="--")
     ax.set_aspect("equal")
-    ax.set_xlabel(f"success, eval seed {_values(table['other_eval_seed'])}")
-    ax.set_ylabel(f"success, eval seed {_values(table['eval_seed'])}")
+    ax.set_xlabel(f"success, eval seed {distinct(table['other_eval_seed'])}")
+    ax.set_ylabel(f"success, eval seed {distinct(table['eval_seed'])}")
     _legend(fig, ax)
     return fig
 
@@ -226,7 +226,8 @@ def screenshot(rrd_dir: Path, out: Path, timeout: float = 90) -> str | None:
     return None
 
 
-def _values(column: pd.Series) -> str:
+def distinct(column: pd.Series) -> str:
+    """The distinct values of a column in order of appearance, comma-separated."""
     return ", ".join(str(v) for v in dict.fromkeys(column))
 
 

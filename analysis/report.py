@@ -289,8 +289,8 @@ def _against_section(doc: Document, study: Study, against: Study, fig_dir: Path)
     if rows:
         doc.table(["arm (folder)", "seeds", "other episodes: mean over seeds", "these episodes: mean over seeds",
                    "change"], rows)
-    seeds = ", ".join(str(s) for s in dict.fromkeys(table["other_eval_seed"]))
-    doc.p(f"Other episodes: eval seed {seeds} under `{against.root}`; jobs matched by their path below each root. "
+    doc.p(f"Other episodes: eval seed {figures.distinct(table['other_eval_seed'])} under `{against.root}`; jobs "
+          "matched by their path below each root. "
           f"Largest change of one evaluation: {100 * table['change'].abs().max():.1f} points. Intervals: Wilson per "
           "evaluation, Student t over training seeds.")
     return table

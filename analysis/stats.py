@@ -194,29 +194,26 @@ def compare(study: Study, reference: str, confidence: float = 0.95) -> pd.DataFr
     return pd.DataFrame(rows)
 
 
-def replication(study: Study, other: Study, confidence: float = 0.95) -> pd.DataFrame:
+def replication(study: Study, other: Study) -> pd.DataFrame:
     """Each evaluation of ``study`` beside the same job's same controller in ``other`` (the same jobs evaluated on
     other episodes, e.g. ``results/confirm.sh``'s against ``results/``), matched by the job's path below each root:
-    one row per matched evaluation with ``success`` and its Wilson ``success_lo``/``_hi``, the same for the other
-    (``other_success``, ...), ``change`` (success - other_success), both evaluation seeds and ``name`` (the job's
-    first path component: the arm's folder). Evaluations counted once (``Study.evaluations``); unmatched ones are
-    left out."""
+    one row per matched evaluation with ``success`` and its Wilson ``success_lo``/``_hi`` (its metrics.json's), the
+    same for the other (``other_success``, ...), ``change`` (success - other_success), both evaluation seeds and
+    ``name`` (the job's first path component: the arm's folder). Evaluations counted once (``Study.evaluations``);
+    unmatched ones are left out."""
     theirs = {(Path(d).relative_to(other.root).as_posix()): m
               for d, m in zip(other.metrics["eval_dir"], other.metrics.to_dict("records"), strict=True)}
     rows = []
     for m in study.evaluations().to_dict("records"):
-        key = Path(m["eval_dir"]).relative_to(study.root).as_posix()
-        o = theirs.get(key)
+        o = theirs.get(Path(m["eval_dir"]).relative_to(study.root).as_posix())
         if o is None:
             continue
         row = {k: m[k] for k in ("job", "arm", "group", "seed", "controller", "eval_seed")}
         row["name"] = m["job"].split("/")[0] if m["controller"] == "ppo" else m["group"]
         row["other_eval_seed"] = o["eval_seed"]
         for prefix, src in (("", m), ("other_", o)):
-            n = int(src["episodes"])
-            wins = round(src["success_rate"] * n)
-            row[f"{prefix}success"] = wins / n
-            row[f"{prefix}success_lo"], row[f"{prefix}success_hi"] = wilson(wins, n, confidence)
+            row |= {f"{prefix}success": src["success_rate"], f"{prefix}success_lo": src["success_lo"],
+                    f"{prefix}success_hi": src["success_hi"]}
         row["change"] = row["success"] - row["other_success"]
         rows.append(row)
     columns = ["job", "arm", "group", "name", "seed", "controller", "eval_seed", "other_eval_seed", "success",
