@@ -1,7 +1,7 @@
 # A privileged planner (ours): the APF whose target attraction follows each UAV's shortest path around every tree
 # of the forest (formation/geodesic.py), not the straight line. It knows the whole forest, so it is a reference for
 # what a controller could fly and a teacher for the imitation (apf@expert=geodesic), not the paper's baseline.
-# Gains chosen on 500 episodes of the training split (README, "A planner that knows the forest").
+# Gains chosen on 500 episodes of the training split (docs/apf.md, "A planner that knows the forest").
 defaults:
   - tuned
   - _self_
