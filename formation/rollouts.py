@@ -48,6 +48,9 @@ EPISODE_GAP_S = 1.0
 """Pause, s, between two episodes on the MCAP log-time axis (Foxglove plays one file as one timeline)."""
 TRAIL_EVERY = 3
 """The .rrd trails keep every third step (and the last): at most 0.21 m apart, a third of the points."""
+RRD_GRID = 2.0**-10
+"""The .rrd's UAV positions and trails are rounded to multiples of this, m (under 1 mm, the MCAP's 3 decimals): the
+zero low mantissa bits of such float32 values let the file's LZ4 take 10% off the .rrd."""
 PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
                     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], np.uint8)
 """UAV colours (RGB), UAV i takes ``PALETTE[i % 10]`` in both files."""
@@ -798,6 +801,11 @@ def blueprint(episode: int | None, num_uavs: int = 9):
         rrb.TimePanel(timeline="step"), collapse_panels=True)
 
 
+def rrd_positions(position: np.ndarray) -> np.ndarray:
+    """UAV positions as the .rrd holds them: float32 on the grid :data:`RRD_GRID`. Shape: that of ``position``."""
+    return (np.round(np.asarray(position, np.float64) / RRD_GRID) * RRD_GRID).astype(np.float32)
+
+
 class _Column:
     """A component column with a given descriptor and arrow array (what ``send_columns`` asks of a column)."""
 
@@ -898,8 +906,9 @@ class RrdWriter:
         rec.log(f"{root}/trees", rr.Cylinders3D.from_fields(centers=trees), const["trees"], static=True)
         targets = np.concatenate([ep.targets, ep.leader_target[None]])
         rec.log(f"{root}/targets", rr.Points3D.from_fields(positions=targets), const["targets"], static=True)
+        position = rrd_positions(ep.position)
         keep = np.unique(np.r_[np.arange(0, s + 1, TRAIL_EVERY), s])  # every few steps and the last
-        rec.log(f"{root}/trail", rr.LineStrips3D.from_fields(strips=ep.position[keep].transpose(1, 0, 2)),
+        rec.log(f"{root}/trail", rr.LineStrips3D.from_fields(strips=position[keep].transpose(1, 0, 2)),
                 const["trail"], static=True)
         # the leader stops at its target: its rows end at the last step it moved (latest-at shows it there after)
         moved = np.flatnonzero(np.any(ep.leader[1:] != ep.leader[:-1], axis=-1))
@@ -907,7 +916,7 @@ class RrdWriter:
         rec.send_columns(f"{root}/formation", indexes=self._index(0, last),
                          columns=[*rr.Transform3D.columns(translation=ep.leader[: last + 1]),
                                   *self._first_row(const["formation"], last + 1)])
-        columns = [*rr.Points3D.columns(positions=ep.position.reshape(-1, 3)).partition(np.full(s + 1, n)),
+        columns = [*rr.Points3D.columns(positions=position.reshape(-1, 3)).partition(np.full(s + 1, n)),
                    *self._first_row(const["uavs"], s + 1)]
         if s:
             # the five series, from step 1 (null at step 0: no reward before the first action); values rounded

@@ -19,9 +19,11 @@ from formation.kernels import CAUSES
 from formation.rollouts import (
     MCAP_NAME,
     PART,
+    RRD_GRID,
     RRD_NAME,
     SERIES,
     TOPICS,
+    TRAIL_EVERY,
     ZSTD_SETTINGS,
     _fixed_float,
     read_mcap,
@@ -180,6 +182,31 @@ def test_rrd_holds_every_episode(logged):
             assert len(colors[0]) == 9 and all(c is None for c in colors[1:])
             assert all(len(p) == 9 for p in batch.column("Points3D:positions").to_pylist())
     assert seen == set(steps)
+
+
+def test_rrd_positions_are_the_mcaps_on_a_sub_millimetre_grid(logged):
+    """The .rrd's UAV positions and trails lie on the 1/1024 m grid and within 1 mm of the MCAP's (3 decimals)."""
+    from rerun.chunk import RrdReader
+
+    out, _ = logged
+    _, episodes = read_mcap(out / MCAP_NAME)
+    mcap = {f"/episodes/{ep.episode:04d}": ep.position for ep in episodes}
+    compared = set()
+    for chunk in RrdReader(str(out / RRD_NAME)).stream():
+        root, _, leaf = str(chunk.entity_path).rpartition("/")
+        if leaf not in ("uavs", "trail"):
+            continue
+        column = "Points3D:positions" if leaf == "uavs" else "LineStrips3D:strips"
+        rows = chunk.to_record_batch().column(column).to_pylist()
+        values, expected = np.array(rows), mcap[root]
+        if leaf == "trail":  # one row, one strip per UAV: every TRAIL_EVERY-th step and the last
+            values = values[0].transpose(1, 0, 2)
+            expected = expected[np.unique(np.r_[np.arange(0, len(expected), TRAIL_EVERY), len(expected) - 1])]
+        assert values.shape == expected.shape, (root, leaf)
+        assert np.array_equal(values / RRD_GRID, np.round(values / RRD_GRID)), (root, leaf)
+        assert np.abs(values - expected).max() <= 1e-3 + 1e-6, (root, leaf)
+        compared.add((root, leaf))
+    assert compared == {(root, leaf) for root in mcap for leaf in ("uavs", "trail")}
 
 
 def test_small_mcap_compression_keeps_every_message_in_fewer_bytes(logged, tmp_path):
