@@ -32,7 +32,7 @@ def chunks(path: Path) -> list[bytes]:
         for record in StreamReader(f, skip_magic=False, emit_chunks=True).records:
             if isinstance(record, Chunk):
                 if record.compression != "zstd":
-                    sys.exit(f"{path}: chunk compression {record.compression!r}, expected zstd")
+                    sys.exit(f"error: {path}: chunk compression {record.compression!r}, expected zstd")
                 out.append(zstandard.ZstdDecompressor().decompress(record.data,
                                                                    max_output_size=record.uncompressed_size))
     return out
@@ -44,7 +44,7 @@ def main() -> None:
     args = parser.parse_args()
     path = args.run / MCAP_NAME if args.run.is_dir() else args.run
     if not path.is_file():
-        sys.exit(f"{path}: no such file")
+        parser.error(f"{path}: no such file")
     raw = chunks(path)
     print(f"{path}: {len(raw)} chunks, {sum(map(len, raw)) / 1e6:.1f} MB uncompressed")
     settings = {f"{name} ({'level' if 'level' in p else 'strategy'} {p.get('level', p.get('strategy'))})":

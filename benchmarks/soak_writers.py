@@ -1,10 +1,11 @@
 """Where the soak's memory growth comes from: 25 short evaluations (100 APF episodes of at most 150 steps each)
-with no rollout files, the MCAP only, or the .rrd only; prints the current RSS after the 5th and the 25th and
-the growth per evaluation.
+with no rollout files, the MCAP only, the .rrd only or both (the default); prints the current RSS after the 5th
+and the 25th and the growth per evaluation.
 
     python benchmarks/soak_writers.py none|mcap|rrd|both
 """
 
+import argparse
 import shutil
 import sys
 import tempfile
@@ -21,9 +22,10 @@ from formation.evaluate import run_episodes  # noqa: E402
 from formation.rollouts import RolloutRecorder, RolloutWriter, World, run_metadata  # noqa: E402
 from runners.evaluate import pilots_for  # noqa: E402
 
-mode = sys.argv[1] if len(sys.argv) > 1 else "both"
-if mode not in ("none", "mcap", "rrd", "both"):
-    sys.exit("error: mode must be none, mcap, rrd or both")
+parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+parser.add_argument("mode", nargs="?", default="both", choices=("none", "mcap", "rrd", "both"),
+                    help="which rollout files each evaluation writes (default: both)")
+mode = parser.parse_args().mode
 cfg = Config()
 cfg.env.max_steps, cfg.eval.batch_size, cfg.eval.progress, cfg.eval.episodes = 150, 100, False, 100
 apf = pilots_for(cfg, "apf")

@@ -72,7 +72,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (split eval)")
     args = parser.parse_args()
-    rows = fly(args.run_dir, args.episodes, args.seed)
+    run_dir = Path(args.run_dir)
+    missing = [name for name in ("config.yaml", "export") if not (run_dir / name).exists()]
+    if missing:
+        parser.error(f"{run_dir} is not a finished training run: it has no {' and no '.join(missing)} "
+                     "(runners/run.py writes both, the ONNX policies under export/)")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    rows = fly(run_dir, args.episodes, args.seed)
     for row in rows:
         print(json.dumps(row))
     print(f"success: {sum(r['success'] for r in rows)}/{len(rows)}")

@@ -276,6 +276,15 @@ def test_fly_onnx_example_agrees_with_the_project_evaluation(tiny_run):
     assert re.search(r"^success: \d/1$", out.stdout, re.M)
 
 
+def test_fly_onnx_example_refuses_a_dir_that_is_not_a_training_run(tmp_path):
+    (tmp_path / "config.yaml").write_text("env: {}\n")  # a config, but no export/
+    for run_dir, missing in ((tmp_path / "nope", "no config.yaml and no export"), (tmp_path, "no export")):
+        out = subprocess.run([sys.executable, str(ROOT / "examples" / "fly_onnx.py"), str(run_dir)],
+                             capture_output=True, text=True, timeout=120, cwd=ROOT)
+        assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr
+        assert f"error: {run_dir} is not a finished training run: it has {missing} " in out.stderr
+
+
 def test_fly_onnx_example_carries_a_recurrent_policys_memory(tmp_path):
     """GRU policies (``ppo.rnn_hidden_dim``): their ONNX exports take and return the hidden state; the example
     flies them episode for episode as the project's evaluation does."""
