@@ -22,7 +22,8 @@ RUNS=${RUNS:-outputs/confirm/eval_seed$EVAL_SEED}
 ARMS=${ARMS:-"ours_shared_dagger_own_gru_rounds6_no_ppo ours_shared_dagger_own_gru_rounds6_gentle
   ours_shared_dagger_own_gru_rounds6_gentle_select ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200
   ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200_margin ours_shared_dagger_own_gru_no_ppo
-  ours_shared_dagger_own_gru_gentle_select_fresh200_margin ours_shared_dagger_escape_select ours_residual"}
+  ours_shared_dagger_own_gru_gentle_select_fresh200_margin ours_shared_dagger_escape_select ours_residual
+  ours_shared_dagger_own_gru128_rounds6_no_ppo ours_shared_dagger_own_gru128_rounds6_gentle_select_fresh200_margin"}
 SEEDS=${SEEDS:-0 1 2}
 # shellcheck disable=SC2086
 first=$(set -- $ARMS; echo "$1")

@@ -109,6 +109,7 @@ declare -A ARM=(
   [ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64 chain.init_run=@ours_shared_dagger_own_gru_rounds6_no_ppo chain.critic_warmup=10 ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000 chain.select_every=50 chain.stage_eval_episodes=200 chain.stage_eval_fresh=true"
   [ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200_margin]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64 chain.init_run=@ours_shared_dagger_own_gru_rounds6_no_ppo chain.critic_warmup=10 ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000 chain.select_every=50 chain.stage_eval_episodes=200 chain.stage_eval_fresh=true chain.select_margin=0.025"
   [ours_shared_dagger_own_gru_gentle_select_fresh200_margin]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=64 chain.init_run=@ours_shared_dagger_own_gru_no_ppo chain.critic_warmup=10 ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000 chain.select_every=50 chain.stage_eval_episodes=200 chain.stage_eval_fresh=true chain.select_margin=0.025"
+  [ours_shared_dagger_own_gru128_rounds6_gentle_select_fresh200_margin]="experiment=ours chain.mode=simultaneous_shared ppo.rnn_hidden_dim=128 chain.init_run=@ours_shared_dagger_own_gru128_rounds6_no_ppo chain.critic_warmup=10 ppo.freeze_normalizer=true heuristic=off ppo.init_std=0.05 ppo.learning_rate=1e-4 reward.collision_penalty=-1000 chain.select_every=50 chain.stage_eval_episodes=200 chain.stage_eval_fresh=true chain.select_margin=0.025"
   [ours_shared_residual_late_hard]="experiment=ours_residual chain.mode=simultaneous_shared ppo.residual_from_step=300 chain.hard_fraction=0.5"
 )
 ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared ours_shared chain_ours
@@ -140,7 +141,8 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_own_gru_rounds6_no_ppo ours_shared_dagger_own_gru128_rounds6_no_ppo
        ours_shared_dagger_own_gru_rounds6_gentle
        ours_shared_dagger_own_gru_rounds6_gentle_select ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200
-       ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200_margin ours_shared_dagger_own_gru_gentle_select_fresh200_margin"
+       ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200_margin ours_shared_dagger_own_gru_gentle_select_fresh200_margin
+       ours_shared_dagger_own_gru128_rounds6_gentle_select_fresh200_margin"
 ARMS=${ARMS:-$ORDER}
 mkdir -p "$OUT"
 [[ -f "$OUT/timings.tsv" ]] || printf "arm\tseed\tseconds\tcommand\n" > "$OUT/timings.tsv"
