@@ -428,14 +428,16 @@ _HEADER = np.dtype([("opcode", "u1"), ("length", "<u8"), ("channel", "<u2"), ("s
 """An MCAP message record's header (31 bytes, packed): opcode, record length, channel id, sequence, times."""
 
 
-def _headers(out: np.ndarray, channel: int, sequence: np.ndarray, ns: np.ndarray) -> None:
+def _headers(out: np.ndarray, channel: int, ns: np.ndarray) -> None:
     """Write the record headers of M messages of one channel into ``out[:, :31]`` (out: (M, 31 + size) uint8,
-    the message bytes after the header)."""
+    the message bytes after the header). ``sequence`` is 0, the value of an optional field left unset (a
+    per-channel counter, when non-zero): the messages carry their episode and step, and a counter that differs in
+    every message cost 2.4 MB of an MCAP of 1000 episodes after zstd."""
     from mcap.opcode import Opcode
 
     head = np.empty(len(out), _HEADER)
     head["opcode"], head["length"], head["channel"] = Opcode.MESSAGE, out.shape[1] - 9, channel
-    head["sequence"], head["log_time"], head["publish_time"] = sequence, ns, ns
+    head["sequence"], head["log_time"], head["publish_time"] = 0, ns, ns
     out[:, : _HEADER.itemsize] = head.view(np.uint8).reshape(len(out), _HEADER.itemsize)
 
 
@@ -513,28 +515,21 @@ class McapWriter:
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="mcap-chunks")
         self._closed: list = []
         self._clock = 0
-        self._seq = dict.fromkeys(self._channels.values(), 0)
         self._templates: dict[int, tuple[_Template, _Template]] = {}
         self.episodes: list[int] = []
-
-    def _sequence(self, channel: int, count: int) -> np.ndarray:
-        """The next ``count`` sequence numbers of a channel (each channel counts its messages from 0)."""
-        first = self._seq[channel]
-        self._seq[channel] = first + count
-        return np.arange(first, first + count, dtype=np.uint32)
 
     def _one(self, topic: str, ns: int, data: bytes) -> None:
         """One message rendered by json.dumps."""
         channel = self._channels[topic]
         out = np.empty((1, _HEADER.itemsize + len(data)), np.uint8)
         out[0, _HEADER.itemsize:] = np.frombuffer(data, np.uint8)
-        _headers(out, channel, self._sequence(channel, 1), np.array([ns]))
+        _headers(out, channel, np.array([ns]))
         self._streams[self._stream_of[topic]].add(out, channel, np.array([ns]))
 
     def _rows(self, topic: str, records: np.ndarray, ns: np.ndarray) -> None:
         """Messages of one topic rendered from a template, (M, 31 + size) uint8 with room for the header."""
         channel = self._channels[topic]
-        _headers(records, channel, self._sequence(channel, len(records)), ns)
+        _headers(records, channel, ns)
         self._streams[topic].add(records, channel, ns)
 
     def _flush(self, name: str, at_least: int = 0) -> None:
@@ -764,7 +759,8 @@ def _groups(episodes: list[Episode], max_steps: int) -> list[list[Episode]]:
 SERIES = (*TERMS, "stability")
 """Scalar series of an episode's ``uavs`` entity in the .rrd, N instances (UAVs) per step each."""
 SERIES_ARCHETYPE = "series"
-"""The custom archetype of those components (float32 columns named ``series:R_obs`` ..): Rerun's own ``Scalars``
+SERIES_DTYPE = np.float16
+"""The custom archetype of those components (float16 columns named ``series:R_obs`` ..): Rerun's own ``Scalars``
 component is float64, and a time-series view reads any numeric column through a component mapping."""
 
 
@@ -776,7 +772,7 @@ def series_component(name: str) -> str:
 def blueprint(episode: int | None, num_uavs: int = 9):
     """The default Rerun blueprint: the 3D view of one episode beside its reward terms and stability.
 
-    The five series lie on the UAVs' entity, ``<episode>/uavs``, one float32 component each; every time-series view
+    The five series lie on the UAVs' entity, ``<episode>/uavs``, one float16 component each; every time-series view
     maps the SeriesLines visualizer's ``Scalars:scalars`` input to its own component (a component mapping, an
     experimental Rerun feature, rerun-sdk 0.41.x pinned) and names the N lines ``uav i`` in the UAV colours.
     """
@@ -919,10 +915,9 @@ class RrdWriter:
         columns = [*rr.Points3D.columns(positions=position.reshape(-1, 3)).partition(np.full(s + 1, n)),
                    *self._first_row(const["uavs"], s + 1)]
         if s:
-            # the five series, from step 1 (null at step 0: no reward before the first action); values rounded
-            # to float16 precision, stored as float32 (zero low mantissa bits, which the rrd's LZ4 compresses)
-            values = np.concatenate([ep.terms[1:], ep.stability[1:, :, None]], axis=-1).astype(np.float16)
-            values = np.ascontiguousarray(values.astype(np.float32).reshape(s * n, len(SERIES)).T)
+            # the five series, from step 1 (null at step 0: no reward before the first action), as float16
+            values = np.concatenate([ep.terms[1:], ep.stability[1:, :, None]], axis=-1).astype(SERIES_DTYPE)
+            values = np.ascontiguousarray(values.reshape(s * n, len(SERIES)).T)
             first = np.arange(s + 1) == 0
             columns += [self._rows(d, pa.array(v), np.where(first, 0, n), first)
                         for d, v in zip(self._series, values, strict=True)]

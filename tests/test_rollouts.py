@@ -175,7 +175,7 @@ def test_rrd_holds_every_episode(logged):
             seen.add(path)
             assert batch.num_rows == steps[path] + 1 and batch.column("step").to_pylist()[0] == 0
             assert {series_component(name) for name in SERIES} <= set(batch.schema.names)
-            assert batch.schema.field(series_component("R_obs")).type.value_type == pa.float32()
+            assert batch.schema.field(series_component("R_obs")).type.value_type == pa.float16()
             stability = batch.column(series_component("stability")).to_pylist()
             assert stability[0] is None and all(len(v) == 9 for v in stability[1:])
             colors = batch.column("Points3D:colors").to_pylist()
@@ -391,7 +391,7 @@ def random_episode(rng, k: int, n: int, s: int, leader: np.ndarray | None = None
 
 def test_values_that_do_not_fit_mid_episode_keep_every_step_in_order(tmp_path):
     """A NaN and a value too large for the fixed width in the middle of an episode: those steps are rendered
-    apart, yet every step 0 .. S is there once, in order, with per-channel sequence numbers 0, 1, 2, ..."""
+    apart, yet every step 0 .. S is there once, in order, on both per-step channels (``sequence`` unset: 0)."""
     from formation.config import EnvConfig
     from formation.rollouts import McapWriter, World
 
@@ -405,9 +405,11 @@ def test_values_that_do_not_fit_mid_episode_keep_every_step_in_order(tmp_path):
     writer.write(eps)
     writer.close()
     with open(tmp_path / "x.mcap", "rb") as f:
-        seen = [(ch.topic, m.sequence, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
-    for topic in ("/uav/state", "/scene"):
-        assert [q for t, q, _ in seen if t == topic] == list(range(3 * (s + 1)))
+        seen = [(ch.topic, m, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+    assert {m.sequence for _, m, _ in seen} == {0}
+    times = {topic: [m.log_time for t, m, _ in seen if t == topic] for topic in ("/uav/state", "/scene")}
+    assert times["/scene"] == times["/uav/state"] and len(times["/scene"]) == 3 * (s + 1)
+    assert times["/scene"] == sorted(set(times["/scene"]))
     states = [m for t, _, m in seen if t == "/uav/state"]
     assert [(m["episode"], m["step"]) for m in states] == [(k, t) for k in range(3) for t in range(s + 1)]
     bad = states[s + 1 + 7]
