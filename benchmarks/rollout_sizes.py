@@ -5,7 +5,8 @@ constant (MCAP) or one entity left out (.rrd), and the difference in size.
     python benchmarks/rollout_sizes.py --episodes 1000
 
 A field held constant still takes its characters, so the difference is what compression could not remove: the
-information in that field. Sizes in MB for the episodes asked for; the full files scale about linearly.
+information in that field. A per-step topic, an entity or the .rrd's footer left out are whole costs. Sizes in MB
+for the episodes asked for; the full files scale about linearly.
 """
 
 from __future__ import annotations
@@ -60,10 +61,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "x.mcap"
 
-        def mcap(eps) -> float:
-            writer = McapWriter(path, world, {"config": ""})
-            writer.write(eps)
-            writer.close()
+        def mcap(eps, leave_out: str = "") -> float:
+            """Size, with the per-step messages of one topic (``leave_out``) not written."""
+            rows = McapWriter._rows
+            McapWriter._rows = lambda self, topic, *a: None if topic == leave_out else rows(self, topic, *a)
+            try:
+                writer = McapWriter(path, world, {"config": ""})
+                writer.write(eps)
+                writer.close()
+            finally:
+                McapWriter._rows = rows
             return _size(path)
 
         whole = mcap(episodes)
@@ -72,13 +79,18 @@ def main() -> None:
         for field, what in (("position", "positions (/uav/state and /scene)"), ("terms", "reward terms and rewards"),
                             ("velocity", "velocities"), ("leader", "the leader (desired)")):
             print(f"  {what:<36} {whole - mcap(_constant(episodes, field)):6.2f} MB")
+        for topic in ("/uav/state", "/scene"):
+            print(f"  {'per-step ' + topic + ' (whole messages)':<36} {whole - mcap(episodes, topic):6.2f} MB")
         rrd_path = Path(tmp) / "x.rrd"
         import rerun
 
         send, log = rerun.RecordingStream.send_columns, rerun.RecordingStream.log
 
-        def rrd(leave_out: str) -> float:
-            """Size with one entity left out, or (``series``) the five scalar series of the ``uavs`` entity."""
+        save = rerun.RecordingStream.save
+
+        def rrd(leave_out: str, footer: bool = True) -> float:
+            """Size with one entity left out, or (``series``) the five scalar series of the ``uavs`` entity; or
+            without the file's footer (its manifest of every chunk)."""
             series = {series_component(name) for name in SERIES}
 
             def keep_send(self, entity, *a, columns=(), **kw):
@@ -89,13 +101,18 @@ def main() -> None:
             def keep_log(self, entity, *a, **kw):
                 return None if entity.endswith(leave_out) else log(self, entity, *a, **kw)
 
+            def keep_save(self, path, **kw):
+                return save(self, path, write_footer=footer, **kw)
+
             rerun.RecordingStream.send_columns, rerun.RecordingStream.log = keep_send, keep_log
+            rerun.RecordingStream.save = keep_save
             try:
                 writer = RrdWriter(rrd_path, world)
                 writer.write(episodes)
                 writer.close()
             finally:
                 rerun.RecordingStream.send_columns, rerun.RecordingStream.log = send, log
+                rerun.RecordingStream.save = save
             return _size(rrd_path)
 
         whole = rrd("/nothing")
@@ -103,6 +120,7 @@ def main() -> None:
         for entity in ("/uavs", "series", "/formation", "/trail", "/trees", "/targets"):
             what = "the five series (in uavs)" if entity == "series" else f"/episodes/*{entity}"
             print(f"  {what:<36} {whole - rrd(entity):6.2f} MB")
+        print(f"  {'the footer (manifest of every chunk)':<36} {whole - rrd('/nothing', footer=False):6.2f} MB")
 
 if __name__ == "__main__":
     main()
