@@ -121,6 +121,21 @@ def main() -> None:
             what = "the five series (in uavs)" if entity == "series" else f"/episodes/*{entity}"
             print(f"  {what:<36} {whole - rrd(entity):6.2f} MB")
         print(f"  {'the footer (manifest of every chunk)':<36} {whole - rrd('/nothing', footer=False):6.2f} MB")
+        constants = RrdWriter._constants
+
+        def bare(self, n, offsets):
+            """The constants of every episode (colours, radii, tree lengths) left out: all but the slots."""
+            out = dict(constants(self, n, offsets))
+            out.update(trees=rerun.Cylinders3D.from_fields(), targets=rerun.Points3D.from_fields(),
+                       trail=rerun.LineStrips3D.from_fields(), uavs=[],
+                       formation=[c for c in out["formation"] if str(c[0]).endswith("positions")])
+            return out
+
+        RrdWriter._constants = bare
+        try:
+            print(f"  {'colours, radii, lengths (11 comps.)':<36} {whole - rrd('/nothing'):6.2f} MB")
+        finally:
+            RrdWriter._constants = constants
 
 if __name__ == "__main__":
     main()
