@@ -16,6 +16,7 @@ import copy
 import sys
 import tempfile
 from pathlib import Path
+from unittest import mock
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -61,16 +62,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "x.mcap"
 
+        rows = McapWriter._rows
+
         def mcap(eps, leave_out: str = "") -> float:
             """Size, with the per-step messages of one topic (``leave_out``) not written."""
-            rows = McapWriter._rows
-            McapWriter._rows = lambda self, topic, *a: None if topic == leave_out else rows(self, topic, *a)
-            try:
+            def keep_rows(self, topic, *a):
+                return None if topic == leave_out else rows(self, topic, *a)
+
+            with mock.patch.object(McapWriter, "_rows", keep_rows):
                 writer = McapWriter(path, world, {"config": ""})
                 writer.write(eps)
                 writer.close()
-            finally:
-                McapWriter._rows = rows
             return _size(path)
 
         whole = mcap(episodes)
@@ -84,9 +86,8 @@ def main() -> None:
         rrd_path = Path(tmp) / "x.rrd"
         import rerun
 
-        send, log = rerun.RecordingStream.send_columns, rerun.RecordingStream.log
-
-        save = rerun.RecordingStream.save
+        stream = rerun.RecordingStream
+        send, log, save = stream.send_columns, stream.log, stream.save
 
         def rrd(leave_out: str, footer: bool = True) -> float:
             """Size with one entity left out, or (``series``) the five scalar series of the ``uavs`` entity; or
@@ -104,15 +105,11 @@ def main() -> None:
             def keep_save(self, path, **kw):
                 return save(self, path, write_footer=footer, **kw)
 
-            rerun.RecordingStream.send_columns, rerun.RecordingStream.log = keep_send, keep_log
-            rerun.RecordingStream.save = keep_save
-            try:
+            with (mock.patch.object(stream, "send_columns", keep_send), mock.patch.object(stream, "log", keep_log),
+                  mock.patch.object(stream, "save", keep_save)):
                 writer = RrdWriter(rrd_path, world)
                 writer.write(episodes)
                 writer.close()
-            finally:
-                rerun.RecordingStream.send_columns, rerun.RecordingStream.log = send, log
-                rerun.RecordingStream.save = save
             return _size(rrd_path)
 
         whole = rrd("/nothing")
@@ -131,11 +128,8 @@ def main() -> None:
                        formation=[c for c in out["formation"] if str(c[0]).endswith("positions")])
             return out
 
-        RrdWriter._constants = bare
-        try:
+        with mock.patch.object(RrdWriter, "_constants", bare):
             print(f"  {'colours, radii, lengths (11 comps.)':<36} {whole - rrd('/nothing'):6.2f} MB")
-        finally:
-            RrdWriter._constants = constants
 
 if __name__ == "__main__":
     main()

@@ -432,7 +432,7 @@ def _headers(out: np.ndarray, channel: int, ns: np.ndarray) -> None:
     """Write the record headers of M messages of one channel into ``out[:, :31]`` (out: (M, 31 + size) uint8,
     the message bytes after the header). ``sequence`` is 0, the value of an optional field left unset (a
     per-channel counter, when non-zero): the messages carry their episode and step, and a counter that differs in
-    every message cost 2.4 MB of an MCAP of 1000 episodes after zstd."""
+    every message cost 2.6 MB of the MCAP of 1000 episodes in ``benchmarks/logging_overhead.py`` after zstd."""
     from mcap.opcode import Opcode
 
     head = np.empty(len(out), _HEADER)
@@ -759,9 +759,10 @@ def _groups(episodes: list[Episode], max_steps: int) -> list[list[Episode]]:
 SERIES = (*TERMS, "stability")
 """Scalar series of an episode's ``uavs`` entity in the .rrd, N instances (UAVs) per step each."""
 SERIES_ARCHETYPE = "series"
-SERIES_DTYPE = np.float16
 """The custom archetype of those components (float16 columns named ``series:R_obs`` ..): Rerun's own ``Scalars``
 component is float64, and a time-series view reads any numeric column through a component mapping."""
+SERIES_DTYPE = np.float16
+"""The series' values in the .rrd (about 3 significant digits; the MCAP holds them to 1e-3)."""
 
 
 def series_component(name: str) -> str:
