@@ -517,17 +517,26 @@ class ChainTrainer:
         for the one shared policy of ``simultaneous_shared``: the demonstrations hold every UAV's samples), then
         ``chain.imitation_rounds`` DAgger rounds in which the fitted actor flies every UAV (:func:`imitate`)."""
         chain = self.cfg.chain
-        if self._demonstrations is None:
-            steps = max(1, math.ceil(chain.imitation_steps / self.cfg.ppo.num_envs))
-            self._demonstrations = apf_sequences(self.cfg, self.cfg.ppo.num_envs, steps,
-                                                 seed=self.cfg.seed * 100_003 + 50_000)
+
+        def demonstrations() -> tuple:  # made once, on the first stage that fits from them (none that resumes)
+            if self._demonstrations is None:
+                steps = max(1, math.ceil(chain.imitation_steps / self.cfg.ppo.num_envs))
+                self._demonstrations = apf_sequences(self.cfg, self.cfg.ppo.num_envs, steps,
+                                                     seed=self.cfg.seed * 100_003 + 50_000)
+            return self._demonstrations
+
         seed = self.cfg.seed * 100_003 + stage.index
         def note(k: int, mse: float) -> None:
             if self.progress and chain.imitation_rounds:
                 tqdm.write(f"{stage.name}: imitation fit {k}/{chain.imitation_rounds} (0: the APF's demonstrations, "
                            f"then DAgger rounds), mse {mse:.5f} (m/s)^2")
 
-        fitted = imitate(self.cfg, runner.alg.actor, runner.alg.critic, self._demonstrations, seed, on_fit=note)
+        def resumed(k: int) -> None:
+            if self.progress:
+                tqdm.write(f"{stage.name}: imitation resumed after fit {k}/{chain.imitation_rounds} (its checkpoint)")
+
+        fitted = imitate(self.cfg, runner.alg.actor, runner.alg.critic, demonstrations, seed, on_fit=note,
+                         checkpoint_dir=self.run_dir / "stages" / stage.name / "imitation", on_resume=resumed)
         write_json(self.run_dir / "stages" / stage.name / "imitation.json", fitted)
         if self.progress:
             tqdm.write(f"{stage.name}: fitted to {fitted['samples']:,} samples (APF demonstrations, "

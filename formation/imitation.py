@@ -25,7 +25,9 @@ steps pull the actor's mean toward the APF's actions on the states of that updat
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -35,6 +37,9 @@ from formation.config import TrainConfig
 from formation.geodesic import Route, route_grid
 from formation.policies import FrozenPolicies, policy_from_actor
 from formation.sim import ForestSim
+
+Demonstrations = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+"""``(obs, actions, starts)`` of :func:`apf_sequences` and :func:`policy_sequences`."""
 
 
 def apf_sequences(cfg: TrainConfig, num_envs: int, steps: int, seed: int
@@ -183,39 +188,110 @@ def fit_recurrent_actor(actor: torch.nn.Module, obs: torch.Tensor, actions: torc
 
 
 def imitate(cfg: TrainConfig, actor: torch.nn.Module, critic: torch.nn.Module,
-            demonstrations: tuple[torch.Tensor, torch.Tensor, torch.Tensor], seed: int,
-            on_fit: Callable[[int, float], None] | None = None) -> dict:
-    """Fit ``actor`` to the APF's ``demonstrations`` (:func:`apf_sequences`), then run ``chain.imitation_rounds``
-    DAgger rounds (:func:`policy_sequences`, each continuing the fit on everything gathered so far for
-    ``chain.imitation_round_epochs``). A recurrent actor is fitted along the sequences, a feed-forward one on their
-    single steps. ``on_fit(round, mse)`` is called after each fit (round 0: the APF's demonstrations alone).
-    Returns what ``imitation.json`` records: samples, epochs, the fit and each round's mse."""
+            demonstrations: Demonstrations | Callable[[], Demonstrations], seed: int,
+            on_fit: Callable[[int, float], None] | None = None, checkpoint_dir: Path | None = None,
+            on_resume: Callable[[int], None] | None = None) -> dict:
+    """Fit ``actor`` to the APF's ``demonstrations`` (:func:`apf_sequences`, or a function that makes them), then run
+    ``chain.imitation_rounds`` DAgger rounds (:func:`policy_sequences`, each continuing the fit on everything
+    gathered so far for ``chain.imitation_round_epochs``). A recurrent actor is fitted along the sequences, a
+    feed-forward one on their single steps. ``on_fit(round, mse)`` is called after each fit (round 0: the APF's
+    demonstrations alone). Returns what ``imitation.json`` records: samples, epochs, the fit and each round's mse.
+
+    With ``checkpoint_dir``, each round's data (``part{k}.pt``) and the models after each fit (``fit{k}.pt``: both
+    models' weights and normalisers, the mse so far) are written there, and a call that finds them goes on after
+    the last fit it finds, as if never stopped: every fit and round is seeded by its index alone. After the last
+    fit only its ``fit{K}.pt`` stays. A killed run loses at most the round in progress. ``on_resume(round)`` is called
+    where a call goes on after a fit it found."""
     chain = cfg.chain
     recurrent = bool(getattr(actor, "is_recurrent", False))
 
-    def fit(data: tuple[torch.Tensor, torch.Tensor, torch.Tensor], epochs: int, fit_seed: int) -> float:
+    def fit(data: Demonstrations, epochs: int, fit_seed: int) -> float:
         obs, actions, starts = data
         if recurrent:
             return fit_recurrent_actor(actor, obs, actions, starts, epochs, seed=fit_seed)
         return fit_actor(actor, obs.reshape(-1, obs.shape[-1]), actions.reshape(-1, 3), epochs, seed=fit_seed)
 
-    update_normalization(actor, critic, demonstrations[0])
-    mse = [fit(demonstrations, chain.imitation_epochs, seed)]
-    if on_fit is not None:
-        on_fit(0, mse[-1])
-    gathered = [demonstrations]
-    envs, steps = demonstrations[0].shape[1] // cfg.env.num_uavs, demonstrations[0].shape[0]
-    for k in range(1, chain.imitation_rounds + 1):
-        new = policy_sequences(cfg, actor, envs, steps, seed=seed + 7_919 * k)
+    store = _RoundStore(checkpoint_dir, chain.imitation_rounds)
+    done, mse, samples, gathered = store.resume(actor, critic)
+    if done >= 0 and on_resume is not None:
+        on_resume(done)
+    if done < 0:
+        demo = demonstrations() if callable(demonstrations) else demonstrations
+        store.save_part(0, demo)
+        update_normalization(actor, critic, demo[0])
+        mse, samples, gathered = [fit(demo, chain.imitation_epochs, seed)], [demo[0].shape[:2].numel()], [demo]
+        store.save_fit(0, actor, critic, mse, samples)
+        if on_fit is not None:
+            on_fit(0, mse[-1])
+    for k in range(max(done, 0) + 1, chain.imitation_rounds + 1):
+        steps, columns = gathered[0][0].shape[:2]
+        new = policy_sequences(cfg, actor, columns // cfg.env.num_uavs, steps, seed=seed + 7_919 * k)
+        store.save_part(k, new)
         update_normalization(actor, critic, new[0])  # every sample enters the statistics once
         gathered.append(new)
+        samples.append(new[0].shape[:2].numel())
         data = tuple(torch.cat(part, dim=1) for part in zip(*gathered, strict=True))
         mse.append(fit(data, chain.imitation_round_epochs, seed + k))
+        store.save_fit(k, actor, critic, mse, samples)
         if on_fit is not None:
             on_fit(k, mse[-1])
-    samples = sum(part[0].shape[0] * part[0].shape[1] for part in gathered)
-    return {"samples": samples, "epochs": chain.imitation_epochs, "mse": mse[-1],
-            "fit": "sequences" if recurrent else "steps", "rounds": chain.imitation_rounds, "round_mse": mse}
+    store.finish()
+    return {"samples": sum(samples), "epochs": chain.imitation_epochs, "mse": mse[-1],
+            "fit": "sequences" if recurrent else "steps", "rounds": chain.imitation_rounds, "round_mse": mse,
+            **({"resumed_after_fit": done} if done >= 0 else {})}
+
+
+class _RoundStore:
+    """The files of :func:`imitate`'s ``checkpoint_dir`` (none where it is None); each written under a temporary
+    name and renamed, so a file that is there is whole."""
+
+    def __init__(self, path: Path | None, rounds: int):
+        self.path, self.rounds = (None if path is None else Path(path)), rounds
+
+    def _save(self, name: str, obj) -> None:
+        if self.path is None:
+            return
+        self.path.mkdir(parents=True, exist_ok=True)
+        tmp = self.path / f"{name}.tmp"
+        torch.save(obj, tmp)
+        os.replace(tmp, self.path / name)
+
+    def save_part(self, k: int, data: Demonstrations) -> None:
+        self._save(f"part{k}.pt", tuple(data))
+
+    def save_fit(self, k: int, actor: torch.nn.Module, critic: torch.nn.Module, mse: list[float],
+                 samples: list[int]) -> None:
+        self._save(f"fit{k}.pt", {"round": k, "rounds": self.rounds, "actor": actor.state_dict(),
+                                  "critic": critic.state_dict(), "mse": list(mse), "samples": samples})
+
+    def resume(self, actor: torch.nn.Module, critic: torch.nn.Module
+               ) -> tuple[int, list[float], list[int], list[Demonstrations]]:
+        """Load the last fit found into the models: (its round, the mse so far, each round's samples, the data it
+        was fitted on), or (-1, [], [], []) where there is none. After the last round's fit nothing is fitted, so
+        its data are not read (nor kept)."""
+        if self.path is None or not self.path.is_dir():
+            return -1, [], [], []
+        fits = sorted((int(f.stem[3:]), f) for f in self.path.glob("fit*.pt") if f.stem[3:].isdigit())
+        for k, path in reversed(fits):
+            if k > self.rounds:
+                continue
+            parts = [self.path / f"part{j}.pt" for j in range(k + 1)]
+            if k < self.rounds and not all(p.is_file() for p in parts):
+                continue
+            state = torch.load(path, weights_only=True)
+            actor.load_state_dict(state["actor"])
+            critic.load_state_dict(state["critic"])
+            gathered = [] if k == self.rounds else [torch.load(p, weights_only=True) for p in parts]
+            return k, list(state["mse"]), list(state["samples"]), gathered
+        return -1, [], [], []
+
+    def finish(self) -> None:
+        """Keep the last fit alone (a run killed before its stage ends loads it instead of fitting again)."""
+        if self.path is None:
+            return
+        for f in self.path.glob("*.pt"):
+            if f.name != f"fit{self.rounds}.pt":
+                f.unlink()
 
 
 class Anchor:

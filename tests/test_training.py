@@ -369,6 +369,8 @@ def test_no_ppo_keeps_the_imitated_actor_as_the_policy(tmp_path):
         policies[steps] = trainer.policies()
         rows = (tmp_path / str(steps) / "train.jsonl")
         assert (not rows.exists()) if steps == 0 else len(rows.read_text().splitlines()) == trainer.iterations > 0
+        kept = tmp_path / str(steps) / "stages" / trainer.stages[0].name / "imitation"
+        assert [f.name for f in kept.iterdir()] == ["fit0.pt"]  # the fit's checkpoint, its data dropped
     assert set(policies[0]) == {0, 1}
     obs = torch.randn(64, 33)
     torch.testing.assert_close(policy_forward(policies[0][0], obs), policy_forward(policies[256][0], obs))
@@ -534,6 +536,56 @@ def test_dagger_rounds_fly_the_fitted_actor_and_label_its_own_states_with_the_ap
     assert after < before / 2, (before, after)  # the APF's actions off its own paths (no fit saw these states)
     for model in (actor, runner.alg.critic):  # every gathered sample entered the statistics once
         assert int(model.obs_normalizer.count) == fitted["samples"]
+
+
+def test_dagger_rounds_killed_after_a_fit_go_on_from_its_checkpoint_as_if_never_stopped(tmp_path):
+    """``imitate(checkpoint_dir=...)``: a run stopped after fit 1 of 3 and called again loads that fit and its data
+    and ends with the uninterrupted run's weights, normalisers and figures; only the last fit's file stays."""
+    from formation.imitation import apf_sequences, imitate
+
+    cfg = TrainConfig(env=EnvConfig(num_uavs=3, max_steps=12), ppo=PPOConfig(num_envs=4, num_steps_per_env=4,
+                                                                                  obs_normalization=True,
+                                                                                  rnn_hidden_dim=8))
+    cfg.chain.imitation_epochs, cfg.chain.imitation_rounds, cfg.chain.imitation_round_epochs = 3, 3, 2
+    demo = apf_sequences(cfg, num_envs=4, steps=20, seed=3)
+
+    def models():
+        torch.manual_seed(0)
+        pilots = Pilots(3, APF(cfg.apf, cfg.env, 4, 3, torch.device("cpu"))).assign(1, None)
+        runner = StageRunner(LearnerVecEnv(cfg.env, cfg.reward, cfg.heuristic, pilots, 4),
+                             train_cfg_dict(cfg.ppo), None, "cpu")
+        return runner.alg.actor, runner.alg.critic
+
+    actor, critic = models()
+    whole = imitate(cfg, actor, critic, demo, seed=5, checkpoint_dir=tmp_path / "whole")
+    assert sorted(f.name for f in (tmp_path / "whole").iterdir()) == ["fit3.pt"]
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_fit_1(k: int, mse: float) -> None:
+        if k == 1:
+            raise Killed
+
+    stopped, made = models(), []
+    with pytest.raises(Killed):
+        imitate(cfg, *stopped, demo, seed=5, on_fit=kill_after_fit_1, checkpoint_dir=tmp_path / "run")
+    assert sorted(f.name for f in (tmp_path / "run").iterdir()) == ["fit0.pt", "fit1.pt", "part0.pt", "part1.pt"]
+    resumed_actor, resumed_critic = models()  # a fresh process: new models, the demonstrations not made again
+    fits, resumes = [], []
+    again = imitate(cfg, resumed_actor, resumed_critic, lambda: made.append(1) or demo, seed=5,
+                    on_fit=lambda k, mse: fits.append(k), checkpoint_dir=tmp_path / "run", on_resume=resumes.append)
+    assert resumes == [1] and fits == [2, 3] and not made
+    assert again.pop("resumed_after_fit") == 1 and again == whole
+    for a, b in ((actor, resumed_actor), (critic, resumed_critic)):
+        for (name, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+            assert torch.equal(x, y), name
+    assert sorted(f.name for f in (tmp_path / "run").iterdir()) == ["fit3.pt"]
+    finished = models()  # after the last fit nothing is fitted again: the models are loaded
+    assert imitate(cfg, *finished, lambda: made.append(1) or demo, seed=5, checkpoint_dir=tmp_path / "run",
+                   on_fit=lambda k, mse: fits.append(k))["round_mse"] == whole["round_mse"]
+    assert fits == [2, 3] and not made
+    assert torch.equal(finished[0].obs_normalizer.mean, actor.obs_normalizer.mean)
 
 
 def test_selection_keeps_the_best_scoring_actor_of_a_stage_and_refines_from_it(tmp_path):
