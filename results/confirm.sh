@@ -23,7 +23,8 @@ ARMS=${ARMS:-"ours_shared_dagger_own_gru_rounds6_no_ppo ours_shared_dagger_own_g
   ours_shared_dagger_own_gru_rounds6_gentle_select ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200
   ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200_margin ours_shared_dagger_own_gru_no_ppo
   ours_shared_dagger_own_gru_gentle_select_fresh200_margin ours_shared_dagger_escape_select ours_residual
-  ours_shared_dagger_own_gru128_rounds6_no_ppo ours_shared_dagger_own_gru128_rounds6_gentle_select_fresh200_margin"}
+  ours_shared_dagger_own_gru128_rounds6_no_ppo ours_shared_dagger_own_gru128_rounds6_gentle_select_fresh200_margin
+  ours_shared_dagger_own_gru256_rounds6_no_ppo"}
 SEEDS=${SEEDS:-0 1 2}
 # shellcheck disable=SC2086
 first=$(set -- $ARMS; echo "$1")
