@@ -51,6 +51,7 @@ from formation.policies import (
     load_policy,
     policy_from_actor,
     policy_obs_dim,
+    save_atomic,
     save_policy,
 )
 from formation.rollouts import TrainingRecorder, World, run_metadata
@@ -237,9 +238,7 @@ class StageRunner(OnPolicyRunner):
         saved = self.alg.save()
         saved["iter"] = self.current_learning_iteration
         saved["infos"] = infos
-        tmp = f"{path}.tmp"
-        torch.save(saved, tmp)
-        os.replace(tmp, path)
+        save_atomic(saved, path)
 
     def load(self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None
              ) -> dict:
@@ -752,7 +751,7 @@ class _Selection:
         self.record["scores"].append({"iteration": iteration, "success_rate": success})
         best = self.record["best"]
         if best is None or success - best["success_rate"] > self.margin + 1e-9:  # k/E rates: no float ties
-            torch.save(runner.alg.actor.state_dict(), self.dir / "best_actor.pt")
+            save_atomic(runner.alg.actor.state_dict(), self.dir / "best_actor.pt")
             self.record["best"] = {"iteration": iteration, "success_rate": success}
         write_json(self.dir / "selection.json", self.record)
 
@@ -826,9 +825,7 @@ class IndependentLearners:
             (stage_dir / f"uav{u}").mkdir(exist_ok=True)
             saved = runner.alg.save()
             saved["iter"], saved["infos"] = int(name.split("_")[-1].split(".")[0]) if "_" in name else -1, None
-            tmp = stage_dir / f"uav{u}" / f"{name}.tmp"
-            torch.save(saved, tmp)
-            os.replace(tmp, stage_dir / f"uav{u}" / name)
+            save_atomic(saved, stage_dir / f"uav{u}" / name)
 
     def load_latest(self, stage_dir: Path, previous: Path | None) -> int:
         """Load this stage's last checkpoint (iterations done) or the previous stage's final weights (0)."""

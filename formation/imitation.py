@@ -25,7 +25,6 @@ steps pull the actor's mean toward the APF's actions on the states of that updat
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -35,7 +34,7 @@ from tensordict import TensorDict
 from formation.apf import APF
 from formation.config import TrainConfig
 from formation.geodesic import Route, route_grid
-from formation.policies import FrozenPolicies, policy_from_actor
+from formation.policies import FrozenPolicies, policy_from_actor, save_atomic
 from formation.sim import ForestSim
 
 Demonstrations = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
@@ -252,9 +251,7 @@ class _RoundStore:
         if self.path is None:
             return
         self.path.mkdir(parents=True, exist_ok=True)
-        tmp = self.path / f"{name}.tmp"
-        torch.save(obj, tmp)
-        os.replace(tmp, self.path / name)
+        save_atomic(obj, self.path / name)
 
     def save_part(self, k: int, data: Demonstrations) -> None:
         self._save(f"part{k}.pt", tuple(data))

@@ -121,12 +121,18 @@ def policy_obs_dim(policy: dict) -> int:
     return (policy["gru"]["weight_ih"] if "gru" in policy else policy["weights"][0]).shape[1]
 
 
-def save_policy(policy: dict, path: str | Path) -> None:
-    """Write a policy file atomically (temporary name, then rename)."""
+def save_atomic(obj, path: str | Path) -> None:
+    """``torch.save`` under a temporary name, then rename: a file under its final name is whole (checkpoints,
+    policies, the imitation's rounds)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(policy, tmp)
+    torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+def save_policy(policy: dict, path: str | Path) -> None:
+    """Write a policy file atomically (:func:`save_atomic`)."""
+    save_atomic(policy, path)
 
 
 def load_policy(path: str | Path, obs_dim: int | None = None, action_dim: int = 3, num_uavs: int | None = None
