@@ -8,8 +8,9 @@
 #   EVAL_SEED=4 bash results/confirm.sh              # another fresh seed, into results/confirm/eval_seed4/
 #
 # Each job is a copy of the arm's small files (config.yaml, run.json, state.json) with eval/ppo and eval/apf from
-# the new episodes, so `python -m analysis.report` reads the folder as it reads results/. Resumable: a finished
-# evaluation is kept. Evaluations without recordings (eval.rollouts=false); run dirs under outputs/confirm/.
+# the new episodes (metrics.json, episodes.jsonl, and the evaluation's config.yaml: the task as flown), so
+# `python -m analysis.report` reads the folder as it reads results/. Resumable: a finished evaluation is kept.
+# Evaluations without recordings (eval.rollouts=false); run dirs under outputs/confirm/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -63,8 +64,8 @@ for arm in $ARMS; do
     evaluate "$apf" apf run="$src"
     mkdir -p "$dst/eval/ppo" "$dst/eval/apf"
     cp "$src"/{config.yaml,run.json,state.json} "$dst/"
-    cp "$RUNS/$arm/seed$seed"/{metrics.json,episodes.jsonl} "$dst/eval/ppo/"
-    cp "$apf"/{metrics.json,episodes.jsonl} "$dst/eval/apf/"
+    cp "$RUNS/$arm/seed$seed"/{metrics.json,episodes.jsonl,config.yaml} "$dst/eval/ppo/"   # config: the task flown
+    cp "$apf"/{metrics.json,episodes.jsonl,config.yaml} "$dst/eval/apf/"
     jobs=$((jobs + 1))
   done
 done

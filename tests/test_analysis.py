@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from analysis import report, stats
+from analysis import curve, report, stats
 from analysis.load import LoadError, load, load_rollouts
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -310,6 +310,55 @@ def test_confirm_flies_the_committed_arms_on_fresh_episodes_for_the_report(sweep
     again = [str(out), "--out", str(tmp_path / "r2"), "--no-stills", "--reference", "chain_no_heuristic"]
     assert report.main(again) == 0
     assert json.loads((tmp_path / "r2" / "report.json").read_text())["reference"] == "PPO experiment=no_heuristic"
+
+
+def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp_path):
+    """``results/density.sh`` on a results/-like folder: each job's PPO and APF fly each number of trees (recorded
+    in the copied config.yaml), and ``analysis.curve`` reads the folder: every evaluation's figures are its
+    metrics.json's, the mean over seeds and its interval are t over the per-seed values, and the difference against
+    the APF is Newcombe's paired one on the episodes both flew. A number that is not one stops with exit code 2."""
+    src, out = tmp_path / "results", tmp_path / "density"
+    for job in sorted(p for p in sweep.iterdir() if (p / "run.json").exists()):
+        meta = json.loads((job / "run.json").read_text())
+        if "experiment=paper" in meta["overrides"]:
+            shutil.copytree(job, src / "chain_paper" / ("" if meta["seed"] == 0 else f"seed{meta['seed']}"))
+    env = {**os.environ, "PY": sys.executable, "SRC": str(src), "OUT": str(out), "RUNS": str(tmp_path / "runs"),
+           "ARMS": "chain_paper", "SEEDS": "0 1", "EPISODES": "6", "TREES": "10 30",
+           "ARGS": "eval.batch_size=6 sim.compile=off sim.threads=1"}
+    proc = subprocess.run(["bash", str(ROOT / "results" / "density.sh")], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads((out / "report" / "curve.json").read_text())
+    assert data["key"] == "env.num_trees" and (out / "report" / "figures" / "success.png").exists()
+    evals = data["evaluations"]
+    assert sorted((r["series"], r["value"]) for r in evals) == [
+        ("APF", 10), ("APF", 30), *[("chain_paper", n) for n in (10, 10, 30, 30)]]
+    for r in evals:
+        d = out / f"trees{r['value']}" / r["job"].split("/", 1)[1] / "eval" / r["controller"]
+        m = json.loads((d / "metrics.json").read_text())
+        assert yaml.safe_load((d / "config.yaml").read_text())["env"]["num_trees"] == r["value"]
+        assert (m["seed"], m["episodes"]) == (3, 6) and same(r["success"], m["success_rate"])
+        if r["controller"] == "ppo":
+            a, b = (np.array([json.loads(line)["success"] for line in (d.parent / c / "episodes.jsonl").read_text()
+                              .splitlines()]) for c in ("ppo", "apf"))
+            counts = [int(x.sum()) for x in (a & b, a & ~b, ~a & b, ~a & ~b)]
+            assert np.allclose([r["diff"], r["diff_lo"], r["diff_hi"]], stats.newcombe_paired(*counts))
+    for row in data["curve"]:
+        mine = [r for r in evals if (r["series"], r["value"]) == (row["series"], row["value"])]
+        assert row["seeds"] == len(mine) == (1 if row["series"] == "APF" else 2)
+        if row["seeds"] == 2:
+            assert np.allclose([row["success"], row["success_lo"], row["success_hi"]],
+                               stats.t_interval([r["success"] for r in mine]), equal_nan=True)
+            assert same(row["diff"], float(np.mean([r["diff"] for r in mine])))
+    bad = subprocess.run(["bash", str(ROOT / "results" / "density.sh")], cwd=ROOT, env={**env, "TREES": "ten"},
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip() == "error: TREES: ten is not a number of trees"
+
+
+def test_curve_on_a_key_no_evaluation_recorded_is_one_line_and_exit_2(sweep, tmp_path, capsys):
+    assert curve.main([str(sweep), "--key", "env.no_such_key", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].endswith("config.yaml: has no key env.no_such_key")
 
 
 # ---------------------------------------------------------------------------------------------- units

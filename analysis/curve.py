@@ -1,0 +1,266 @@
+"""Success against a task parameter: the same policies and the APF flown at several values of one config key.
+
+    python -m analysis.curve results/density/eval_seed3 --key env.num_trees [--out DIR]
+
+DIR holds one folder per value (``results/density.sh`` makes ``trees20/``, ``trees30/``, ...), each in
+``results/confirm.sh``'s layout: a copy of a training job per arm and seed with ``eval/ppo`` and ``eval/apf``,
+whose ``config.yaml`` is the task as flown (where the key's value is read); one *series* per arm folder. A
+multirun dir that sweeps the key (``runners/run.py -m env.num_trees=30,40,50``) works too: a training run's
+evaluations flew its own task, and its series is its group less the key. And one series for the APF (identical
+APF evaluations counted once). Per series and value: the success rate as the mean over
+training seeds with a Student t interval (Wilson's across episodes where there is one seed), the failures by
+cause, and the difference against the APF that flew the same episodes: per seed Newcombe's paired interval, over
+seeds Student t on the per-seed differences. Writes ``curve.md``, ``curve.html``, ``curve.json`` and PNG figures.
+Exit code 2 with one line when DIR holds no such evaluations, or an evaluation does not record the key.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no screen
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from formation.metrics import wilson  # noqa: E402
+
+from .load import LoadError, Study, flatten, load, read_yaml  # noqa: E402
+from .report import EXIT_BAD_INPUT, Document, _records, _save, fmt, fmt_ci  # noqa: E402
+from .stats import newcombe_paired, pair_episodes, t_interval  # noqa: E402
+
+APF = "APF"
+"""The series of the APF's evaluations."""
+
+
+def task_value(eval_dir: str | Path, key: str, job_dir: str | Path | None = None):
+    """The value of ``key`` (dotted) in the config an evaluation flew: its own ``config.yaml``, else its job's (a
+    training run's final evaluation flies the run's own task)."""
+    path = Path(eval_dir) / "config.yaml"
+    if not path.is_file() and job_dir is not None:
+        path = Path(job_dir) / "config.yaml"
+    if not path.is_file():
+        raise LoadError(f"{path}: missing, so the task this evaluation flew is not recorded")
+    flat = flatten(read_yaml(path) or {})
+    if key not in flat:
+        raise LoadError(f"{path}: has no key {key}")
+    return flat[key]
+
+
+def _series(job: str, group: str, controller: str, key: str) -> str:
+    """APF; or a trained policy's arm folder (``<value folder>/<arm>[/seed<S>]``), else its group less the key."""
+    if controller == "apf":
+        return APF
+    parts = job.split("/")
+    if len(parts) > 1:
+        return parts[1]
+    return " ".join(t for t in group.split(" ") if not t.startswith(f"{key}=")) or group
+
+
+def evaluations(study: Study, key: str) -> pd.DataFrame:
+    """One row per evaluation: job, seed, controller, series, value, success (and Wilson lo/hi), tree and time-out
+    rates, and for a trained policy its paired difference against the APF of its own job (``diff``, ``diff_lo``,
+    ``diff_hi``; Newcombe). APF evaluations identical at one value are one row."""
+    metrics = study.metrics.copy()
+    paths = {job.name: job.path for job in study.jobs}
+    metrics["value"] = [task_value(d, key, paths.get(j)) for d, j in zip(metrics["eval_dir"], metrics["job"],
+                                                                         strict=True)]
+    metrics["series"] = [_series(j, g, c, key) for j, g, c in zip(metrics["job"], metrics["group"],
+                                                                  metrics["controller"], strict=True)]
+    apf = metrics["series"] == APF
+    metrics = metrics[~(apf & metrics.duplicated(subset=["series", "value", "digest"]))].copy()
+    several = metrics[metrics["series"] == APF].groupby("value")["digest"].nunique()
+    for value in several[several > 1].index:  # the APF flew different tasks at one value: one series per arm
+        rows = (metrics["series"] == APF) & (metrics["value"] == value)
+        metrics.loc[rows, "series"] = [f"{APF} ({_series(j, j, 'ppo', key)})" for j in metrics.loc[rows, "job"]]
+    episodes = study.episodes
+    rows = []
+    for m in metrics.to_dict("records"):
+        row = {k: m[k] for k in ("job", "seed", "controller", "series", "value", "eval_seed", "episodes")}
+        row |= {"success": m["success_rate"], "success_lo": m["success_lo"], "success_hi": m["success_hi"],
+                "tree": m.get("collision_tree", math.nan), "timeout": m["timeout_rate"]}
+        row["diff"] = row["diff_lo"] = row["diff_hi"] = math.nan
+        if m["controller"] != "apf":
+            mine = episodes[(episodes["job"] == m["job"]) & (episodes["controller"] == m["controller"])]
+            theirs = episodes[(episodes["job"] == m["job"]) & (episodes["controller"] == "apf")]
+            pairs = pair_episodes(mine, theirs) if len(theirs) else None
+            if pairs is not None:
+                a, b = pairs["success_a"].astype(bool), pairs["success_b"].astype(bool)
+                row["diff"], row["diff_lo"], row["diff_hi"] = newcombe_paired(
+                    int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()), int((~a & ~b).sum()))
+        rows.append(row)
+    return pd.DataFrame(rows).sort_values(["series", "value", "seed"], kind="stable", ignore_index=True)
+
+
+def curve(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
+    """One row per (series, value): seeds, per-seed successes, the success (mean over seeds) with its interval and
+    how it was made (``interval``: ``t over seeds`` or ``Wilson``), the mean tree and time-out rates, and the
+    difference against the APF (mean over seeds; t over seeds, or the one seed's Newcombe interval)."""
+    rows = []
+    for (series, value), ev in evals.groupby(["series", "value"], sort=False):
+        row = {"series": series, "value": value, "seeds": len(ev), "per_seed": list(ev["success"]),
+               "tree": float(ev["tree"].mean()), "timeout": float(ev["timeout"].mean())}
+        if len(ev) > 1:
+            row["success"], row["success_lo"], row["success_hi"] = t_interval(ev["success"], confidence)
+            row["diff"], row["diff_lo"], row["diff_hi"] = t_interval(ev["diff"], confidence)
+            row["interval"] = "t over seeds"
+        else:
+            one = ev.iloc[0]
+            for k in ("success", "success_lo", "success_hi", "diff", "diff_lo", "diff_hi"):
+                row[k] = float(one[k])
+            if confidence != 0.95:  # metrics.json holds 95% intervals
+                row["success_lo"], row["success_hi"] = wilson(round(one["success"] * one["episodes"]),
+                                                              int(one["episodes"]), confidence)
+            row["interval"] = "Wilson"
+        rows.append(row)
+    order = [APF, *sorted(s for s in evals["series"].unique() if s != APF)]
+    table = pd.DataFrame(rows)
+    table["rank"] = [order.index(s) if s in order else len(order) for s in table["series"]]
+    return table.sort_values(["rank", "value"], ignore_index=True).drop(columns="rank")
+
+
+# ---------------------------------------------------------------------------------------------- figures
+
+
+def _lines(ax, table: pd.DataFrame, column: str, band: bool = True) -> None:
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, (series, rows) in enumerate(table.groupby("series", sort=False)):
+        apf = series.startswith(APF)
+        color = "black" if apf else colors[i % len(colors)]
+        x, y = rows["value"].astype(float), rows[column].astype(float)
+        ax.plot(x, y, ls="--" if apf else "-", marker="s" if apf else "o", ms=4, color=color, label=series)
+        if band and f"{column}_lo" in rows:
+            ax.fill_between(x, rows[f"{column}_lo"].astype(float), rows[f"{column}_hi"].astype(float),
+                            color=color, alpha=0.15, lw=0)
+
+
+def success_figure(table: pd.DataFrame, key: str) -> Figure:
+    """Success against the key's value per series, 95% bands (t over seeds, or Wilson for one seed)."""
+    fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
+    _lines(ax, table, "success")
+    ax.set_xlabel(key)
+    ax.set_ylabel("success rate")
+    ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
+    ax.grid(alpha=0.3)
+    fig.legend(loc="outside right upper", fontsize=7)
+    return fig
+
+
+def difference_figure(table: pd.DataFrame, key: str) -> Figure:
+    """Each trained series' success minus the APF's on the same episodes, against the key's value, 95% bands."""
+    fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
+    _lines(ax, table[~table["series"].str.startswith(APF)].rename(columns=lambda c: c.replace("diff", "d")), "d")
+    ax.axhline(0, color="black", lw=0.8)
+    ax.set_xlabel(key)
+    ax.set_ylabel("success minus the APF's (paired)")
+    ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
+    ax.grid(alpha=0.3)
+    fig.legend(loc="outside right upper", fontsize=7)
+    return fig
+
+
+def failures_figure(table: pd.DataFrame, key: str) -> Figure:
+    """Tree collisions and time-outs (mean over seeds) against the key's value, one panel each."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), layout="constrained", sharey=True)
+    for ax, (column, title) in zip(axes, (("tree", "tree collisions"), ("timeout", "time-outs")), strict=True):
+        _lines(ax, table, column, band=False)
+        ax.set_title(title)
+        ax.set_xlabel(key)
+        ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("share of episodes")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside right upper", fontsize=7)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------- report
+
+
+def build(study: Study, key: str, out: Path) -> tuple[Document, pd.DataFrame, pd.DataFrame]:
+    """The document, the curve table and the per-evaluation table; figures into ``out/figures``."""
+    evals = evaluations(study, key)
+    table = curve(evals)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    doc = Document(f"Success against {key}: {study.root}")
+    seeds = ", ".join(str(s) for s in sorted(evals["eval_seed"].dropna().unique()))
+    doc.p(f"Evaluation seed {seeds}; {len(evals)} evaluations ({evals['episodes'].sum():.0f} episodes). Success: the "
+          "mean over training seeds with a 95% Student t interval (one seed: Wilson across its episodes). Against "
+          "the APF: on the same episodes, per seed Newcombe's paired interval, over seeds t on the differences.")
+    doc.h("Success")
+    header = [key, *dict.fromkeys(table["series"])]
+    cells = {(r["series"], r["value"]): r for r in table.to_dict("records")}
+    rows = []
+    for value in sorted(table["value"].unique()):
+        row = [str(value)]
+        for series in header[1:]:
+            r = cells.get((series, value))
+            row.append("" if r is None else fmt_ci(r["success"], r["success_lo"], r["success_hi"], "%")
+                       + ("" if series.startswith(APF) else
+                          f"; {_signed(r['diff'], r['diff_lo'], r['diff_hi'])} vs APF") + f" ({r['seeds']})")
+        rows.append(row)
+    doc.table(header, rows)
+    doc.p("Each cell: success [95%]; for a trained policy, its difference against the APF in points [95%]; in "
+          "brackets at the end, the number of training seeds.")
+    _save(success_figure(table, key), fig_dir / "success.png")
+    doc.img("success.png", f"Success against {key}, 95% bands")
+    _save(difference_figure(table, key), fig_dir / "difference.png")
+    doc.img("difference.png", "Success minus the APF's on the same episodes, 95% bands")
+    doc.h("Failures")
+    doc.table(["series", key, "seeds", "tree collisions", "time-outs"],
+              [[r["series"], str(r["value"]), str(r["seeds"]), fmt(r["tree"], "%"), fmt(r["timeout"], "%")]
+               for r in table.to_dict("records")])
+    _save(failures_figure(table, key), fig_dir / "failures.png")
+    doc.img("failures.png", f"Tree collisions and time-outs against {key} (mean over training seeds)")
+    doc.h("Every evaluation")
+    doc.table(["job", "controller", key, "success [95% Wilson]", "vs APF (paired)", "tree", "time-out"],
+              [[r["job"], r["controller"], str(r["value"]), fmt_ci(r["success"], r["success_lo"], r["success_hi"], "%"),
+                _signed(r["diff"], r["diff_lo"], r["diff_hi"]), fmt(r["tree"], "%"), fmt(r["timeout"], "%")]
+               for r in evals.to_dict("records")])
+    return doc, table, evals
+
+
+def _signed(d, lo, hi) -> str:
+    if d != d:
+        return ""
+    bounds = "" if lo != lo else f" [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    return f"{100 * d:+.1f}{bounds}"
+
+
+def write(study: Study, key: str, out: Path) -> Path:
+    """Write curve.md, curve.html, curve.json and figures/ into ``out``; returns curve.md's path."""
+    out.mkdir(parents=True, exist_ok=True)
+    doc, table, evals = build(study, key, out)
+    (out / "curve.md").write_text(doc.markdown() + "\n")
+    (out / "curve.html").write_text(doc.html(out / "figures") + "\n")
+    (out / "curve.json").write_text(json.dumps({"key": key, "curve": _records(table),
+                                                "evaluations": _records(evals)}, indent=1) + "\n")
+    return out / "curve.md"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m analysis.curve", description=__doc__.splitlines()[0])
+    parser.add_argument("dir", type=Path, help="one folder per value, each in results/confirm.sh's layout")
+    parser.add_argument("--key", default="env.num_trees",
+                        help="the dotted config key that varies (default: %(default)s)")
+    parser.add_argument("--out", type=Path, default=None, help="output dir (default: DIR/report)")
+    args = parser.parse_args(argv)
+    try:
+        study = load(args.dir, progress=True)
+        path = write(study, args.key, args.out or args.dir / "report")
+    except LoadError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"curve: {path} and {path.with_suffix('.html')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
