@@ -128,34 +128,50 @@ def curve(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
 # ---------------------------------------------------------------------------------------------- figures
 
 
-def _lines(ax, table: pd.DataFrame, column: str, band: bool = True) -> None:
+def _lines(ax, table: pd.DataFrame, column: str, evals: pd.DataFrame | None = None) -> None:
+    """One line per series through its mean over seeds; with ``evals``, each seed's value as a dot with its 95%
+    interval across episodes (``column_lo``/``_hi``), offset a little along x so that seeds do not hide each other."""
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for i, (series, rows) in enumerate(table.groupby("series", sort=False)):
+    names = list(dict.fromkeys(table["series"]))
+    step = float(pd.Series(sorted(table["value"].astype(float).unique())).diff().min() or 1.0)
+    if step != step:
+        step = 1.0
+    trained = [n for n in names if not n.startswith(APF)]  # the same colour for a series in every figure
+    for i, series in enumerate(names):
+        rows = table[table["series"] == series]
         apf = series.startswith(APF)
-        color = "black" if apf else colors[i % len(colors)]
-        x, y = rows["value"].astype(float), rows[column].astype(float)
-        ax.plot(x, y, ls="--" if apf else "-", marker="s" if apf else "o", ms=4, color=color, label=series)
-        if band and f"{column}_lo" in rows:
-            ax.fill_between(x, rows[f"{column}_lo"].astype(float), rows[f"{column}_hi"].astype(float),
-                            color=color, alpha=0.15, lw=0)
+        color = "black" if apf else colors[trained.index(series) % len(colors)]
+        ax.plot(rows["value"].astype(float), rows[column].astype(float), ls="--" if apf else "-",
+                marker="s" if apf else "o", ms=4, color=color, label=series)
+        if evals is None:
+            continue
+        mine = evals[evals["series"] == series].dropna(subset=[column])
+        shift = (i - (len(names) - 1) / 2) * 0.04 * step
+        y = mine[column].astype(float)
+        ax.errorbar(mine["value"].astype(float) + shift, y, fmt=".", ms=3, lw=0.7, alpha=0.5, color=color,
+                    yerr=[y - mine[f"{column}_lo"].astype(float), mine[f"{column}_hi"].astype(float) - y])
 
 
-def success_figure(table: pd.DataFrame, key: str) -> Figure:
-    """Success against the key's value per series, 95% bands (t over seeds, or Wilson for one seed)."""
+def success_figure(table: pd.DataFrame, evals: pd.DataFrame, key: str) -> Figure:
+    """Success against the key's value: per series the mean over training seeds (line), each seed with its 95%
+    Wilson interval (dots)."""
     fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
-    _lines(ax, table, "success")
+    _lines(ax, table, "success", evals)
     ax.set_xlabel(key)
     ax.set_ylabel("success rate")
+    ax.set_ylim(top=1.005)
     ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
     ax.grid(alpha=0.3)
     fig.legend(loc="outside right upper", fontsize=7)
     return fig
 
 
-def difference_figure(table: pd.DataFrame, key: str) -> Figure:
-    """Each trained series' success minus the APF's on the same episodes, against the key's value, 95% bands."""
+def difference_figure(table: pd.DataFrame, evals: pd.DataFrame, key: str) -> Figure:
+    """Each trained series' success minus the APF's on the same episodes against the key's value: the mean over
+    seeds (line), each seed with its paired 95% interval (dots)."""
     fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
-    _lines(ax, table[~table["series"].str.startswith(APF)].rename(columns=lambda c: c.replace("diff", "d")), "d")
+    trained = ~table["series"].str.startswith(APF)
+    _lines(ax, table[trained], "diff", evals[evals["controller"] != "apf"])
     ax.axhline(0, color="black", lw=0.8)
     ax.set_xlabel(key)
     ax.set_ylabel("success minus the APF's (paired)")
@@ -169,7 +185,7 @@ def failures_figure(table: pd.DataFrame, key: str) -> Figure:
     """Tree collisions and time-outs (mean over seeds) against the key's value, one panel each."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), layout="constrained", sharey=True)
     for ax, (column, title) in zip(axes, (("tree", "tree collisions"), ("timeout", "time-outs")), strict=True):
-        _lines(ax, table, column, band=False)
+        _lines(ax, table, column)
         ax.set_title(title)
         ax.set_xlabel(key)
         ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
@@ -209,10 +225,12 @@ def build(study: Study, key: str, out: Path) -> tuple[Document, pd.DataFrame, pd
     doc.table(header, rows)
     doc.p("Each cell: success [95%]; for a trained policy, its difference against the APF in points [95%]; in "
           "brackets at the end, the number of training seeds.")
-    _save(success_figure(table, key), fig_dir / "success.png")
-    doc.img("success.png", f"Success against {key}, 95% bands")
-    _save(difference_figure(table, key), fig_dir / "difference.png")
-    doc.img("difference.png", "Success minus the APF's on the same episodes, 95% bands")
+    _save(success_figure(table, evals, key), fig_dir / "success.png")
+    doc.img("success.png", f"Success against {key}: the mean over training seeds, and each seed with its 95% "
+                           "Wilson interval")
+    _save(difference_figure(table, evals, key), fig_dir / "difference.png")
+    doc.img("difference.png", "Success minus the APF's on the same episodes: the mean over training seeds, and each "
+                              "seed with its paired 95% interval (Newcombe)")
     doc.h("Failures")
     doc.table(["series", key, "seeds", "tree collisions", "time-outs"],
               [[r["series"], str(r["value"]), str(r["seeds"]), fmt(r["tree"], "%"), fmt(r["timeout"], "%")]
