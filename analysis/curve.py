@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import numbers
 import sys
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no screen
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
@@ -128,27 +130,43 @@ def curve(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
 # ---------------------------------------------------------------------------------------------- figures
 
 
+def _numeric(values) -> bool:
+    return all(isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_) for v in values)
+
+
+def _positions(values: pd.Series, order: list) -> pd.Series:
+    """x of each value: the value itself where every value is a number, else its place in ``order`` (a category)."""
+    return values.astype(float) if _numeric(order) else values.map({v: i for i, v in enumerate(order)}).astype(float)
+
+
+def _axis(ax, order: list, key: str) -> None:
+    ax.set_xlabel(key)
+    if not _numeric(order):
+        ax.set_xticks(range(len(order)), [str(v) for v in order])
+
+
 def _lines(ax, table: pd.DataFrame, column: str, evals: pd.DataFrame | None = None) -> None:
     """One line per series through its mean over seeds; with ``evals``, each seed's value as a dot with its 95%
     interval across episodes (``column_lo``/``_hi``), offset a little along x so that seeds do not hide each other."""
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     names = list(dict.fromkeys(table["series"]))
-    step = float(pd.Series(sorted(table["value"].astype(float).unique())).diff().min() or 1.0)
-    if step != step:
-        step = 1.0
+    order = list(dict.fromkeys(table["value"]))
+    xs = sorted(_positions(pd.Series(order), order).unique())
+    step = float(pd.Series(xs).diff().min()) if len(xs) > 1 else 1.0
     trained = [n for n in names if not n.startswith(APF)]  # the same colour for a series in every figure
     for i, series in enumerate(names):
         rows = table[table["series"] == series]
         apf = series.startswith(APF)
         color = "black" if apf else colors[trained.index(series) % len(colors)]
-        ax.plot(rows["value"].astype(float), rows[column].astype(float), ls="--" if apf else "-",
+        line = ("--" if apf else "-") if _numeric(order) else "none"  # no line between categories
+        ax.plot(_positions(rows["value"], order), rows[column].astype(float), ls=line,
                 marker="s" if apf else "o", ms=4, color=color, label=series)
         if evals is None:
             continue
         mine = evals[evals["series"] == series].dropna(subset=[column])
         shift = (i - (len(names) - 1) / 2) * 0.04 * step
         y = mine[column].astype(float)
-        ax.errorbar(mine["value"].astype(float) + shift, y, fmt=".", ms=3, lw=0.7, alpha=0.5, color=color,
+        ax.errorbar(_positions(mine["value"], order) + shift, y, fmt=".", ms=3, lw=0.7, alpha=0.5, color=color,
                     yerr=[y - mine[f"{column}_lo"].astype(float), mine[f"{column}_hi"].astype(float) - y])
 
 
@@ -157,7 +175,7 @@ def success_figure(table: pd.DataFrame, evals: pd.DataFrame, key: str) -> Figure
     Wilson interval (dots)."""
     fig, ax = plt.subplots(figsize=(9, 5), layout="constrained")
     _lines(ax, table, "success", evals)
-    ax.set_xlabel(key)
+    _axis(ax, list(dict.fromkeys(table["value"])), key)
     ax.set_ylabel("success rate")
     ax.set_ylim(top=1.005)
     ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
@@ -173,7 +191,7 @@ def difference_figure(table: pd.DataFrame, evals: pd.DataFrame, key: str) -> Fig
     trained = ~table["series"].str.startswith(APF)
     _lines(ax, table[trained], "diff", evals[evals["controller"] != "apf"])
     ax.axhline(0, color="black", lw=0.8)
-    ax.set_xlabel(key)
+    _axis(ax, list(dict.fromkeys(table["value"])), key)
     ax.set_ylabel("success minus the APF's (paired)")
     ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
     ax.grid(alpha=0.3)
@@ -187,7 +205,7 @@ def failures_figure(table: pd.DataFrame, key: str) -> Figure:
     for ax, (column, title) in zip(axes, (("tree", "tree collisions"), ("timeout", "time-outs")), strict=True):
         _lines(ax, table, column)
         ax.set_title(title)
-        ax.set_xlabel(key)
+        _axis(ax, list(dict.fromkeys(table["value"])), key)
         ax.yaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("share of episodes")

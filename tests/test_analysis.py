@@ -11,7 +11,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
+import scipy.stats
 import yaml
 
 from analysis import curve, report, stats
@@ -362,6 +364,32 @@ def test_curve_on_a_key_no_evaluation_recorded_is_one_line_and_exit_2(sweep, tmp
 
 
 # ---------------------------------------------------------------------------------------------- units
+
+
+def test_curve_means_seeds_with_t_keeps_one_seeds_wilson_and_plots_categories(tmp_path):
+    """Two seeds: the mean with Student t (scipy's, by hand); one seed: its own interval and difference; the APF
+    first, values in order; a key whose values are names (env.pattern) plots them as categories."""
+    def row(series, value, seed, success, diff=math.nan):
+        return {"job": f"{value}/{series}", "seed": seed, "controller": "apf" if series == "APF" else "ppo",
+                "series": series, "value": value, "eval_seed": 3, "episodes": 100, "success": success,
+                "success_lo": success - 0.05, "success_hi": success + 0.01, "tree": 0.1, "timeout": 1 - success - 0.1,
+                "diff": diff, "diff_lo": diff - 0.03, "diff_hi": diff + 0.03}
+    evals = pd.DataFrame([row("arm", 50, 0, 0.80, 0.05), row("arm", 50, 1, 0.86, 0.11), row("arm", 20, 0, 0.97, 0.0),
+                          row("APF", 50, 0, 0.75), row("APF", 20, 0, 0.97)])
+    table = curve.curve(evals)
+    order = list(zip(table["series"], table["value"], strict=True))
+    assert order == [("APF", 20), ("APF", 50), ("arm", 20), ("arm", 50)]
+    two = table.iloc[3]
+    half = scipy.stats.t.ppf(0.975, 1) * np.std([0.80, 0.86], ddof=1) / math.sqrt(2)
+    assert two["interval"] == "t over seeds" and two["seeds"] == 2 and two["per_seed"] == [0.80, 0.86]
+    assert np.allclose([two["success"], two["success_lo"], two["success_hi"]], [0.83, 0.83 - half, 0.83 + half])
+    assert np.isclose(two["diff"], 0.08) and np.isclose(two["diff_hi"] - two["diff"], half)
+    one = table.iloc[2]
+    assert one["interval"] == "Wilson"
+    assert np.allclose([one["success_lo"], one["success_hi"], one["diff_lo"]], [0.92, 0.98, -0.03])
+    cats = evals.assign(value=evals["value"].map({50: "v", 20: "line"}))
+    fig = curve.success_figure(curve.curve(cats), cats, "env.pattern")
+    assert [t.get_text() for t in fig.axes[0].get_xticklabels()] == ["line", "v"]
 
 
 def test_rollout_loader_computes_stability_and_trees_near(tmp_path):
