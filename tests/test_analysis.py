@@ -315,10 +315,11 @@ def test_confirm_flies_the_committed_arms_on_fresh_episodes_for_the_report(sweep
 
 
 def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp_path):
-    """``results/density.sh`` on a results/-like folder: each job's PPO and APF fly each number of trees (recorded
-    in the copied config.yaml), and ``analysis.curve`` reads the folder: every evaluation's figures are its
-    metrics.json's, the mean over seeds and its interval are t over the per-seed values, and the difference against
-    the APF is Newcombe's paired one on the episodes both flew. A number that is not one stops with exit code 2."""
+    """``results/density.sh`` (``results/vary.sh`` for env.num_trees) on a results/-like folder: each job's PPO and
+    APF fly each number of trees (recorded in the copied config.yaml), and ``analysis.curve`` reads the folder: every
+    evaluation's figures are its metrics.json's, the mean over seeds and its interval are t over the per-seed values,
+    and the difference against the APF is Newcombe's paired one on the episodes both flew. A number that is not one,
+    a key that is not env.*, a value that cannot name a folder: exit code 2 with one line."""
     src, out = tmp_path / "results", tmp_path / "density"
     for job in sorted(p for p in sweep.iterdir() if (p / "run.json").exists()):
         meta = json.loads((job / "run.json").read_text())
@@ -355,6 +356,11 @@ def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp
     bad = subprocess.run(["bash", str(ROOT / "results" / "density.sh")], cwd=ROOT, env={**env, "TREES": "ten"},
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.strip() == "error: TREES: ten is not a number of trees"
+    for more, line in (({"KEY": "pattern"}, "error: KEY: 'pattern' is not an env.* key (e.g. KEY=env.pattern)"),
+                       ({"KEY": "env.pattern", "VALUES": "v ../x"}, "error: VALUES: '../x' cannot name a folder")):
+        bad = subprocess.run(["bash", str(ROOT / "results" / "vary.sh")], cwd=ROOT, env={**env, **more},
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and bad.stderr.strip() == line
 
 
 def test_curve_on_a_key_no_evaluation_recorded_is_one_line_and_exit_2(sweep, tmp_path, capsys):
