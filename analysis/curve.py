@@ -3,16 +3,16 @@
     python -m analysis.curve results/density/eval_seed3 --key env.num_trees [--out DIR]
 
 DIR holds one folder per value (``results/density.sh`` makes ``trees20/``, ``trees30/``, ...), each in
-``results/confirm.sh``'s layout: a copy of a training job per arm and seed with ``eval/ppo`` and ``eval/apf``,
-whose ``config.yaml`` is the task as flown (where the key's value is read); one *series* per arm folder. A
-multirun dir that sweeps the key (``runners/run.py -m env.num_trees=30,40,50``) works too: a training run's
-evaluations flew its own task, and its series is its group less the key. And one series for the APF (identical
-APF evaluations counted once). Per series and value: the success rate as the mean over
-training seeds with a Student t interval (Wilson's across episodes where there is one seed), the failures by
-cause, and the difference against the APF that flew the same episodes: per seed Newcombe's paired interval, over
-seeds Student t on the per-seed differences. Writes ``curve.md``, ``curve.html``, ``curve.json`` and PNG figures.
-Exit code 2 with one line when DIR holds no such evaluations, or an evaluation does not record the key.
-"""
+``results/confirm.sh``'s layout: a copy of a training job per arm and seed with ``eval/ppo`` and ``eval/apf``, whose
+``config.yaml`` is the task as flown (where the key's value is read); one *series* per arm folder. A multirun dir
+that sweeps the key (``runners/run.py -m env.num_trees=30,40,50``) works too: a training run's evaluations flew its
+own task, and its series is its group less the key. And one series for the APF (identical APF evaluations counted
+once), and one for each APF evaluated on its own in a value's folder (an evaluation dir such as ``apf_retuned/``:
+the APF with gains tuned at that value). Per series and value: the success rate as the mean over training seeds with
+a Student t interval (Wilson's across episodes where there is one seed), the failures by cause, and the difference
+against the APF that flew the same episodes: per seed Newcombe's paired interval, over seeds Student t on the
+per-seed differences. Writes ``curve.md``, ``curve.html``, ``curve.json`` and PNG figures. Exit code 2 with one line
+when DIR holds no such evaluations, or an evaluation does not record the key."""
 
 from __future__ import annotations
 
@@ -55,13 +55,15 @@ def task_value(eval_dir: str | Path, key: str, job_dir: str | Path | None = None
     return flat[key]
 
 
-def _series(job: str, group: str, controller: str, key: str) -> str:
-    """APF; or a trained policy's arm folder (``<value folder>/<arm>[/seed<S>]``), else its group less the key."""
-    if controller == "apf":
+def _series(job: str, group: str, controller: str, key: str, kind: str = "train") -> str:
+    """APF (a training job's own APF evaluation); or the job's folder below the value's (``<value folder>/<arm>
+    [/seed<S>]``: a trained policy's arm, an APF evaluated on its own such as ``apf_retuned``), else its group less
+    the key."""
+    if controller == "apf" and kind == "train":
         return APF
     parts = job.split("/")
     if len(parts) > 1:
-        return parts[1]
+        return f"{APF} ({parts[1]})" if controller == "apf" else parts[1]
     return " ".join(t for t in group.split(" ") if not t.startswith(f"{key}=")) or group
 
 
@@ -73,8 +75,9 @@ def evaluations(study: Study, key: str) -> pd.DataFrame:
     paths = {job.name: job.path for job in study.jobs}
     metrics["value"] = [task_value(d, key, paths.get(j)) for d, j in zip(metrics["eval_dir"], metrics["job"],
                                                                          strict=True)]
-    metrics["series"] = [_series(j, g, c, key) for j, g, c in zip(metrics["job"], metrics["group"],
-                                                                  metrics["controller"], strict=True)]
+    kinds = {job.name: job.kind for job in study.jobs}
+    metrics["series"] = [_series(j, g, c, key, kinds.get(j, "train"))
+                         for j, g, c in zip(metrics["job"], metrics["group"], metrics["controller"], strict=True)]
     apf = metrics["series"] == APF
     metrics = metrics[~(apf & metrics.duplicated(subset=["series", "value", "digest"]))].copy()
     several = metrics[metrics["series"] == APF].groupby("value")["digest"].nunique()
@@ -121,7 +124,9 @@ def curve(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
                                                               int(one["episodes"]), confidence)
             row["interval"] = "Wilson"
         rows.append(row)
-    order = [APF, *sorted(s for s in evals["series"].unique() if s != APF)]
+    names = evals["series"].unique()
+    order = [APF, *sorted(s for s in names if s.startswith(f"{APF} ")), *sorted(s for s in names
+                                                                            if not s.startswith(APF))]
     table = pd.DataFrame(rows)
     table["rank"] = [order.index(s) if s in order else len(order) for s in table["series"]]
     return table.sort_values(["rank", "value"], ignore_index=True).drop(columns="rank")
@@ -157,7 +162,7 @@ def _lines(ax, table: pd.DataFrame, column: str, evals: pd.DataFrame | None = No
     for i, series in enumerate(names):
         rows = table[table["series"] == series]
         apf = series.startswith(APF)
-        color = "black" if apf else colors[trained.index(series) % len(colors)]
+        color = ("black" if series == APF else "grey") if apf else colors[trained.index(series) % len(colors)]
         line = ("--" if apf else "-") if _numeric(order) else "none"  # no line between categories
         ax.plot(_positions(rows["value"], order), rows[column].astype(float), ls=line,
                 marker="s" if apf else "o", ms=4, color=color, label=series)
