@@ -317,16 +317,16 @@ def test_confirm_flies_the_committed_arms_on_fresh_episodes_for_the_report(sweep
 def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp_path):
     """``results/density.sh`` (``results/vary.sh`` for env.num_trees) on a results/-like folder: each job's PPO and
     APF fly each number of trees (recorded in the copied config.yaml), and ``analysis.curve`` reads the folder: every
-    evaluation's figures are its metrics.json's, the mean over seeds and its interval are t over the per-seed values,
-    and the difference against the APF is Newcombe's paired one on the episodes both flew. A number that is not one,
-    a key that is not env.*, a value that cannot name a folder: exit code 2 with one line."""
+    evaluation's figures are its metrics.json's, and the difference against the APF is Newcombe's paired one on the
+    episodes both flew. A number that is not one, a key that is not env.*, a value that cannot name a folder: exit
+    code 2 with one line."""
     src, out = tmp_path / "results", tmp_path / "density"
     for job in sorted(p for p in sweep.iterdir() if (p / "run.json").exists()):
         meta = json.loads((job / "run.json").read_text())
         if "experiment=paper" in meta["overrides"]:
             shutil.copytree(job, src / "chain_paper" / ("" if meta["seed"] == 0 else f"seed{meta['seed']}"))
     env = {**os.environ, "PY": sys.executable, "SRC": str(src), "OUT": str(out), "RUNS": str(tmp_path / "runs"),
-           "ARMS": "chain_paper", "SEEDS": "0 1", "EPISODES": "6", "TREES": "10 30",
+           "ARMS": "chain_paper", "SEEDS": "0", "EPISODES": "6", "TREES": "10 30",
            "ARGS": "eval.batch_size=6 sim.compile=off sim.threads=1"}
     proc = subprocess.run(["bash", str(ROOT / "results" / "density.sh")], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=600)
@@ -334,8 +334,8 @@ def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp
     data = json.loads((out / "report" / "curve.json").read_text())
     assert data["key"] == "env.num_trees" and (out / "report" / "figures" / "success.png").exists()
     evals = data["evaluations"]
-    assert sorted((r["series"], r["value"]) for r in evals) == [
-        ("APF", 10), ("APF", 30), *[("chain_paper", n) for n in (10, 10, 30, 30)]]
+    assert sorted((r["series"], r["value"]) for r in evals) == [("APF", 10), ("APF", 30), ("chain_paper", 10),
+                                                                 ("chain_paper", 30)]
     for r in evals:
         d = out / f"trees{r['value']}" / r["job"].split("/", 1)[1] / "eval" / r["controller"]
         m = json.loads((d / "metrics.json").read_text())
@@ -346,13 +346,10 @@ def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp
                               .splitlines()]) for c in ("ppo", "apf"))
             counts = [int(x.sum()) for x in (a & b, a & ~b, ~a & b, ~a & ~b)]
             assert np.allclose([r["diff"], r["diff_lo"], r["diff_hi"]], stats.newcombe_paired(*counts))
-    for row in data["curve"]:
+    for row in data["curve"]:  # one seed: its own figures (the means over seeds: the unit test below)
         mine = [r for r in evals if (r["series"], r["value"]) == (row["series"], row["value"])]
-        assert row["seeds"] == len(mine) == (1 if row["series"] == "APF" else 2)
-        if row["seeds"] == 2:
-            assert np.allclose([row["success"], row["success_lo"], row["success_hi"]],
-                               stats.t_interval([r["success"] for r in mine]), equal_nan=True)
-            assert same(row["diff"], float(np.mean([r["diff"] for r in mine])))
+        assert row["seeds"] == len(mine) == 1 and row["interval"] == "Wilson"
+        assert same(row["success"], mine[0]["success"]) and same(row["success_lo"], mine[0]["success_lo"])
     bad = subprocess.run(["bash", str(ROOT / "results" / "density.sh")], cwd=ROOT, env={**env, "TREES": "ten"},
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.strip() == "error: TREES: ten is not a number of trees"

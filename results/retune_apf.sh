@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The APF with its gains tuned at each value of one task key, beside results/vary.sh's evaluations of that key: at
+# each value, benchmarks/tune_apf.sh's sweep on the training split (seed 0, as the default gains were tuned at 40
+# trees and the 3x3 wall), then the best gains flown on the evaluation episodes, into
+# <vary.sh's OUT>/<PREFIX><value>/apf_retuned/ (an evaluation dir: metrics.json, episodes.jsonl, config.yaml), which
+# python -m analysis.curve draws as the series "APF (apf_retuned)".
+#
+#   KEY=env.pattern VALUES="grid3x3_xy v line" bash results/retune_apf.sh     # then: bash results/vary.sh (its curve)
+#
+# Resumable: a value with a finished evaluation is kept; a value whose sweep finished (best.txt) is not swept again.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+KEY=${KEY:-}
+VALUES=${VALUES:-}
+[[ "$KEY" =~ ^env\.[a-z_]+$ ]] || { echo "error: KEY: '$KEY' is not an env.* key (e.g. KEY=env.pattern)" >&2; exit 2; }
+[[ -n "$VALUES" ]] || { echo "error: VALUES: give the values of $KEY to tune the APF at" >&2; exit 2; }
+EVAL_SEED=${EVAL_SEED:-3}
+EPISODES=${EPISODES:-1000}
+PREFIX=${PREFIX:-${KEY#env.}_}
+OUT=${OUT:-results/${KEY#env.}/eval_seed$EVAL_SEED}
+RUNS=${RUNS:-outputs/${KEY#env.}/eval_seed$EVAL_SEED}
+for value in $VALUES; do
+  [[ "$value" =~ ^[A-Za-z0-9_.+-]+$ ]] || { echo "error: VALUES: '$value' cannot name a folder" >&2; exit 2; }
+done
+for value in $VALUES; do
+  tune="$RUNS/$PREFIX$value/tune_apf" dir="$RUNS/$PREFIX$value/apf_retuned" dst="$OUT/$PREFIX$value/apf_retuned"
+  if [[ -f "$dst/metrics.json" ]]; then continue; fi
+  if [[ ! -s "$tune/best.txt" ]]; then
+    echo "== $KEY=$value: the APF gain sweep (benchmarks/tune_apf.sh, training split) into $tune"
+    mkdir -p "$tune"
+    ARGS="$KEY=$value ${ARGS:-}" OUT="$tune" PY="$PY" bash benchmarks/tune_apf.sh > "$tune/sweep.log"
+    PY="$PY" bash benchmarks/tune_apf.sh best "$tune"/stage1 "$tune"/stage2 "$tune"/stage3 > "$tune/best.txt.tmp"
+    mv "$tune/best.txt.tmp" "$tune/best.txt"
+  fi
+  best=$(cat "$tune/best.txt")
+  echo "== $KEY=$value: the APF with $best on eval seed $EVAL_SEED"
+  # shellcheck disable=SC2086
+  $PY runners/evaluate.py controller=apf $best "$KEY=$value" eval.seed="$EVAL_SEED" eval.episodes="$EPISODES" \
+    eval.rollouts=false eval.progress=false ${ARGS:-} overwrite=true hydra.run.dir="$dir" > /dev/null
+  mkdir -p "$dst"
+  cp "$dir"/{metrics.json,episodes.jsonl,config.yaml} "$dst/"
+done
