@@ -56,20 +56,20 @@ stage() {  # one Hydra multirun into $1 with the remaining overrides
   $PY runners/evaluate.py -m eval=tune "hydra.sweep.dir=$dir" "${EXTRA[@]}" "$@" >/dev/null
 }
 best() {  # value of key $2 in the best config of sweep dir $1
-  summary "$1" | head -1 | tr ' ' '\n' | sed -n "s/^$2=//p"
+  summary "$1" | sed -n 1p | tr ' ' '\n' | sed -n "s/^$2=//p"
 }
 
 S1=$OUT/stage1
 stage "$S1" apf.tree_influence=0.2,0.3,0.45 apf.escape_gap=0.1,0.15,0.25 apf.escape_softness=0.02,0.1
-echo "stage 1 (best 5):"; summary "$S1" | head -5
+echo "stage 1 (best 5):"; summary "$S1" | sed -n 1,5p
 
 S2=$OUT/stage2
 stage "$S2" apf.tree_influence="$(best "$S1" tree_influence)" apf.escape_gap="$(best "$S1" escape_gap)" \
   apf.escape_softness="$(best "$S1" escape_softness)" apf.k_slot=0.4,0.8,1.2 apf.k_target=0.15,0.3 apf.goal_taper=0,0.5
-echo "stages 1-2 (best 5):"; summary "$S1" "$S2" | head -5
+echo "stages 1-2 (best 5):"; summary "$S1" "$S2" | sed -n 1,5p
 
 S3=$OUT/stage3
 stage "$S3" apf.k_target="$(best "$S2" k_target)" apf.goal_taper="$(best "$S2" goal_taper)" \
   apf.escape_softness="$(best "$S1" escape_softness)" apf.tree_influence=0.1,0.2 apf.escape_gap=0.05,0.1 \
   apf.k_slot=1.2,1.6
-echo "all stages (best 5):"; summary "$S1" "$S2" "$S3" | head -5
+echo "all stages (best 5):"; summary "$S1" "$S2" "$S3" | sed -n 1,5p
