@@ -360,6 +360,33 @@ def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp
         assert bad.returncode == 2 and bad.stderr.strip() == line
 
 
+def test_apf_tuning_names_its_best_gains_as_overrides_and_retune_checks_its_input(tmp_path):
+    """``benchmarks/tune_apf.sh best DIR...`` prints the best-scoring job's gains as apf.* overrides (what
+    ``results/retune_apf.sh`` flies); a sweep dir with no finished job, a bad key or value: one line, exit 1 or 2."""
+    gains = {"k_slot": 1.2, "k_target": 0.15, "k_tree": 0.05, "tree_influence": 0.1, "escape_gap": 0.05,
+             "escape_softness": 0.02, "goal_taper": 0.0}
+    for stage, job, rate, k_slot in (("s1", 0, 0.5, 0.4), ("s1", 1, 0.7, 0.8), ("s2", 0, 0.6, 1.6)):
+        d = tmp_path / stage / str(job)
+        d.mkdir(parents=True)
+        (d / "metrics.json").write_text(json.dumps({"success_rate": rate, "success_ci95": [rate - 0.1, rate + 0.1]}))
+        (d / "config.yaml").write_text(yaml.safe_dump({"apf": gains | {"k_slot": k_slot}}))
+    env = {**os.environ, "PY": sys.executable}
+    best = subprocess.run(["bash", str(ROOT / "benchmarks" / "tune_apf.sh"), "best", str(tmp_path / "s1"),
+                           str(tmp_path / "s2")], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert best.returncode == 0, best.stderr
+    assert best.stdout.split() == [f"apf.{k}={gains[k] if k != 'k_slot' else 0.8}" for k in gains]
+    none = subprocess.run(["bash", str(ROOT / "benchmarks" / "tune_apf.sh"), "best", str(tmp_path / "nothing")],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert none.returncode == 1 and none.stderr.strip().startswith("error: no finished sweep job")
+    for more, line in (({"KEY": "env.pattern", "VALUES": ""}, "error: VALUES: give the values of env.pattern to tune "
+                                                               "the APF at"),
+                       ({"KEY": "pattern", "VALUES": "v"}, "error: KEY: 'pattern' is not an env.* key (e.g. "
+                                                           "KEY=env.pattern)")):
+        bad = subprocess.run(["bash", str(ROOT / "results" / "retune_apf.sh")], cwd=ROOT, env={**env, **more},
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and bad.stderr.strip() == line
+
+
 def test_curve_on_a_key_no_evaluation_recorded_is_one_line_and_exit_2(sweep, tmp_path, capsys):
     assert curve.main([str(sweep), "--key", "env.no_such_key", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
