@@ -13,18 +13,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-KEY=${KEY:-}
-VALUES=${VALUES:-}
-[[ "$KEY" =~ ^env\.[a-z_]+$ ]] || { echo "error: KEY: '$KEY' is not an env.* key (e.g. KEY=env.pattern)" >&2; exit 2; }
-[[ -n "$VALUES" ]] || { echo "error: VALUES: give the values of $KEY to tune the APF at" >&2; exit 2; }
-EVAL_SEED=${EVAL_SEED:-3}
+WANT="to tune the APF at"
+# shellcheck source=results/task_values.sh
+source results/task_values.sh
 EPISODES=${EPISODES:-1000}
-PREFIX=${PREFIX:-${KEY#env.}_}
-OUT=${OUT:-results/${KEY#env.}/eval_seed$EVAL_SEED}
-RUNS=${RUNS:-outputs/${KEY#env.}/eval_seed$EVAL_SEED}
-for value in $VALUES; do
-  [[ "$value" =~ ^[A-Za-z0-9_.+-]+$ ]] || { echo "error: VALUES: '$value' cannot name a folder" >&2; exit 2; }
-done
 for value in $VALUES; do
   tune="$RUNS/$PREFIX$value/tune_apf" dir="$RUNS/$PREFIX$value/apf_retuned" dst="$OUT/$PREFIX$value/apf_retuned"
   mkdir -p "$tune"

@@ -14,19 +14,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
-KEY=${KEY:-}
-VALUES=${VALUES:-}
-[[ "$KEY" =~ ^env\.[a-z_]+$ ]] || { echo "error: KEY: '$KEY' is not an env.* key (e.g. KEY=env.pattern)" >&2; exit 2; }
-[[ -n "$VALUES" ]] || { echo "error: VALUES: give the values of $KEY to fly (e.g. VALUES=\"v line\")" >&2; exit 2; }
-EVAL_SEED=${EVAL_SEED:-3}
-PREFIX=${PREFIX:-${KEY#env.}_}      # the folder of a value: <PREFIX><value> (pattern_v, trees20)
+WANT="to fly (e.g. VALUES=\"v line\")"
+# shellcheck source=results/task_values.sh
+source results/task_values.sh
 ARMS=${ARMS:-"ours_shared_dagger_own_gru256_rounds6_no_ppo ours_shared_dagger_own_gru128_rounds6_no_ppo
   ours_shared_dagger_own_gru_rounds6_no_ppo"}
-OUT=${OUT:-results/${KEY#env.}/eval_seed$EVAL_SEED}
-RUNS=${RUNS:-outputs/${KEY#env.}/eval_seed$EVAL_SEED}
-for value in $VALUES; do
-  [[ "$value" =~ ^[A-Za-z0-9_.+-]+$ ]] || { echo "error: VALUES: '$value' cannot name a folder" >&2; exit 2; }
-done
 for value in $VALUES; do
   echo "== $KEY=$value"
   OUT="$OUT/$PREFIX$value" RUNS="$RUNS/$PREFIX$value" ARMS="$ARMS" EVAL_SEED="$EVAL_SEED" REPORT=0 \
