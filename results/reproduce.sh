@@ -102,6 +102,8 @@ declare -A ARM=(
   [ours_shared_dagger_own_gru_rounds6_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=6 apf@expert=own ppo.rnn_hidden_dim=64 chain.steps_per_stage=0"
   [ours_shared_dagger_own_gru128_rounds6_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=6 apf@expert=own ppo.rnn_hidden_dim=128 chain.steps_per_stage=0"
   [ours_shared_dagger_own_gru256_rounds6_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=6 apf@expert=own ppo.rnn_hidden_dim=256 chain.steps_per_stage=0"
+  [ours_shared_dagger_own_gru512_rounds6_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=6 apf@expert=own ppo.rnn_hidden_dim=512 chain.steps_per_stage=0"
+  [ours_shared_dagger_own_gru256_rounds10_no_ppo]="experiment=ours_imitation chain.mode=simultaneous_shared chain.imitation_rounds=10 apf@expert=own ppo.rnn_hidden_dim=256 chain.steps_per_stage=0"
   [ours_shared_residual_select]="experiment=ours_residual chain.mode=simultaneous_shared chain.select_every=10 chain.stage_eval_episodes=200"
   [ours_shared_residual_escape_select]="experiment=ours_residual chain.mode=simultaneous_shared ppo.observe_escape=true chain.select_every=10 chain.stage_eval_episodes=200"
   # chain.init_run=@ARM: the policies of ARM's job of the same training seed (its committed copy under $OUT)
@@ -140,6 +142,7 @@ ORDER="chain_paper chain_best no_heuristic best_no_heuristic simultaneous_shared
        ours_shared_dagger_route_gentle ours_shared_dagger_route_no_ppo ours_shared_dagger_sensed_route_no_ppo
        ours_shared_dagger_own_route_no_ppo ours_shared_dagger_own_gru_no_ppo
        ours_shared_dagger_own_gru_rounds6_no_ppo ours_shared_dagger_own_gru128_rounds6_no_ppo ours_shared_dagger_own_gru256_rounds6_no_ppo
+       ours_shared_dagger_own_gru512_rounds6_no_ppo ours_shared_dagger_own_gru256_rounds10_no_ppo
        ours_shared_dagger_own_gru_rounds6_gentle
        ours_shared_dagger_own_gru_rounds6_gentle_select ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200
        ours_shared_dagger_own_gru_rounds6_gentle_select_fresh200_margin ours_shared_dagger_own_gru_gentle_select_fresh200_margin
