@@ -28,7 +28,8 @@ from runners import common  # noqa: E402
 
 
 def run_policies(run_dir: Path, cfg: Config) -> dict[int, dict]:
-    """The final policies of a finished training run (UAVs without one fly the APF, as in training)."""
+    """The final policies of a finished training run (UAVs without one fly the APF, as in training); a run of one
+    shared policy flies it in every UAV of any ``env.num_uavs``, a run of one policy per UAV only its own number."""
     state = run_dir / STATE_FILE
     if not state.exists() or not (run_dir / "policies").is_dir():
         raise ConfigError("run", f"{run_dir} holds no policies (is it a training run dir?)")
@@ -37,6 +38,14 @@ def run_policies(run_dir: Path, cfg: Config) -> dict[int, dict]:
         raise ConfigError("run", f"{run_dir} is not finished ({len(progress['finished'])} of {progress['stages']} "
                                  "stages): resume it first")
     obs_dim = 3 + 6 + 3 * cfg.env.obs_trees + 6
+    saved = OmegaConf.load(run_dir / "config.yaml") if (run_dir / "config.yaml").is_file() else OmegaConf.create()
+    if OmegaConf.select(saved, "chain.mode") == "simultaneous_shared":
+        return _shared_policy(run_dir, cfg, obs_dim)
+    trained = OmegaConf.select(saved, "env.num_uavs")
+    if trained is not None and trained != cfg.env.num_uavs:
+        raise ConfigError("env.num_uavs", f"{cfg.env.num_uavs} UAVs, but {run_dir} trained one policy per UAV of "
+                                          f"{trained}: only a run of one shared policy (chain.mode="
+                                          "simultaneous_shared) flies a formation of another size")
     files = {u: run_dir / "policies" / f"uav{u}.pt" for u in range(cfg.env.num_uavs)}
     missing = [u for u in _trained_uavs(run_dir, cfg.env.num_uavs) if not files.get(u, Path()).is_file()]
     if missing:
@@ -50,6 +59,18 @@ def run_policies(run_dir: Path, cfg: Config) -> dict[int, dict]:
     if not policies:
         raise ConfigError("run", f"{run_dir} holds no policies")
     return policies
+
+
+def _shared_policy(run_dir: Path, cfg: Config, obs_dim: int) -> dict[int, dict]:
+    """A shared policy's run: its one policy for every UAV, in a formation of any size. Its observation (SPEC 3: the
+    two nearest UAVs, the sensed trees, its own slot) does not depend on the number of UAVs, so a formation of
+    ``env.num_uavs`` other than the run's flies it as it is."""
+    path = run_dir / "policies" / "uav0.pt"
+    try:
+        policy = load_policy(path, obs_dim)
+    except PolicyError as err:
+        raise ConfigError("run", str(err)) from err
+    return dict.fromkeys(range(cfg.env.num_uavs), policy)
 
 
 def _trained_uavs(run_dir: Path, num_uavs: int) -> list[int]:

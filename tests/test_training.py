@@ -1435,3 +1435,42 @@ def test_init_run_refuses_what_does_not_fit(tmp_path):
     with pytest.raises(RunError, match="is not a run dir with policies/"):
         ChainTrainer(cfg, tmp_path / "run", progress=False).run()
     assert not (tmp_path / "run").exists()  # refused before any work
+
+
+@pytest.mark.parametrize("mode", ["simultaneous_shared", "chain"])
+def test_a_shared_policy_flies_a_formation_of_any_size_and_per_uav_policies_refuse_one(mode, tmp_path):
+    """A shared policy's observation (SPEC 3) does not depend on the number of UAVs, so ``runners/evaluate.py``
+    flies its run's one policy in every UAV of a formation of another ``env.num_uavs``; a run of one policy per UAV
+    stops with one line naming env.num_uavs and exit 2."""
+    from formation.chain import ChainTrainer, make_frozen_pilots
+    from formation.config import Config, ConfigError
+    from formation.evaluate import run_episodes
+    from runners.evaluate import run_env, run_policies
+
+    cfg = TrainConfig()
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, 128, 0
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    run_dir = tmp_path / mode
+    ChainTrainer(cfg, run_dir, progress=False).run()
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    assert set(run_policies(run_dir, run_env(run_dir, Config(), []))) == {0, 1}
+    four = run_env(run_dir, Config(), ["env.num_uavs=4"])
+    four.eval.episodes, four.eval.batch_size, four.eval.progress = 3, 3, False
+    if mode == "chain":
+        with pytest.raises(ConfigError, match="one policy per UAV of 2") as err:
+            run_policies(run_dir, four)
+        assert err.value.key == "env.num_uavs"
+        ev = subprocess.run([sys.executable, str(ROOT / "runners" / "evaluate.py"), "controller=ppo", f"run={run_dir}",
+                             "env.num_uavs=4", "eval.episodes=3", f"hydra.run.dir={tmp_path / 'ev'}"],
+                            capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert ev.returncode == 2 and ev.stderr.strip().startswith("error: env.num_uavs:"), ev.stderr[-2000:]
+        assert len(ev.stderr.strip().splitlines()) == 1
+        return
+    policies = run_policies(run_dir, four)
+    saved = torch.load(run_dir / "policies" / "uav0.pt", weights_only=True)
+    assert set(policies) == {0, 1, 2, 3}
+    assert all(torch.equal(w, s) for p in policies.values() for w, s in zip(p["weights"], saved["weights"],
+                                                                              strict=True))
+    rows = run_episodes(four, make_frozen_pilots(four, policies))
+    assert len(rows) == 3 and all(r["steps"] >= 1 for r in rows)
