@@ -187,13 +187,17 @@ def _value_of(key: str, overrides: list[str]) -> str | None:
     return None
 
 
-def git_commit() -> str:
+def git_commit(root: Path = ROOT) -> str:
+    """HEAD of the project's checkout, with ``-dirty`` where it has changes; ``unknown`` outside git or when git
+    does not answer in 30 s. ``git status`` runs with ``--no-optional-locks``: it never writes the index, so runs
+    that start side by side, or one killed while it asks, cannot leave an ``index.lock`` that stops a commit."""
     try:
-        out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain"], capture_output=True, text=True,
-                               timeout=5)
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=30)
+        dirty = subprocess.run(["git", "--no-optional-locks", "-C", str(root), "status", "--porcelain"],
+                               capture_output=True, text=True, timeout=30)
         return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if out.returncode == 0 else "unknown"
-    except OSError:
+    except (OSError, subprocess.TimeoutExpired):
         return "unknown"
 
 

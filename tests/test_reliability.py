@@ -524,3 +524,29 @@ def test_replay_of_a_truncated_rollout_file(name, args, rollouts, tmp_path):
     code, _, err = finish(start("replay.py", [str(copy), *args, "--out", str(tmp_path / "x.rrd")]
                                 if args else [str(copy)], tmp_path))
     one_line_exit_2(code, err, name)
+
+
+def test_recording_the_git_commit_never_writes_the_index_and_survives_a_git_that_hangs(tmp_path, monkeypatch):
+    """Every run records HEAD (and -dirty); its ``git status`` must not take the index lock, which a run killed while
+    it asks (or a timeout) would leave behind, stopping the user's next commit."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(tmp_path), *args], capture_output=True, text=True, check=True).stdout
+
+    git("init", "-q")
+    (tmp_path / "a.txt").write_text("a\n")
+    git("add", "a.txt")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "a")
+    head = git("rev-parse", "HEAD").strip()
+    index = tmp_path / ".git" / "index"
+    os.utime(tmp_path / "a.txt", (time.time() + 5, time.time() + 5))  # stale stat info: a plain status rewrites it
+    before = (index.read_bytes(), index.stat().st_mtime_ns)
+    assert common.git_commit(tmp_path) == head
+    assert (index.read_bytes(), index.stat().st_mtime_ns) == before and not (tmp_path / ".git" / "index.lock").exists()
+    (tmp_path / "a.txt").write_text("b\n")
+    assert common.git_commit(tmp_path) == f"{head}-dirty"
+
+    def hangs(*args, **kwargs):
+        raise subprocess.TimeoutExpired(args[0], kwargs.get("timeout", 0))
+
+    monkeypatch.setattr(common.subprocess, "run", hangs)
+    assert common.git_commit(tmp_path) == "unknown"
