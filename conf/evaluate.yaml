@@ -15,6 +15,9 @@ controller: apf
 # a finished training run dir (path): controller=ppo flies its policies, controller=apf its task and APF
 # (the APF the run's own evaluation flew); null: the APF on this config's env
 run: null
+# more finished training run dirs of run's task (list of paths): with controller=ppo every UAV flies the mean of
+# the mean actions of run's policy and theirs, an ensemble (ours; []: run's policies alone)
+ensemble: []
 # allow writing into a hydra.run.dir that already holds results (they are replaced) (ours)
 overwrite: false
 

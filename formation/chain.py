@@ -44,8 +44,10 @@ from formation.imitation import Anchor, apf_sequences, imitate
 from formation.learner_env import LearnerVecEnv
 from formation.patterns import centre_uav, formation_offsets
 from formation.policies import (
+    EnsemblePolicies,
     FrozenPolicies,
     PolicyError,
+    architecture,
     check_policy_fits,
     load_actor_from_policy,
     load_policy,
@@ -895,13 +897,23 @@ def escape_monitor(cfg: Config, observe: bool, num_envs: int, device: torch.devi
     return base or APF(cfg.apf, cfg.env, num_envs, cfg.env.num_uavs, device, compile=compile)
 
 
-def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[ForestSim], Pilots]:
+def make_frozen_pilots(cfg: Config, policies: dict[int, dict], ensemble: list[dict[int, dict]] | None = None
+                       ) -> Callable[[ForestSim], Pilots]:
     """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF. Residual policies (their
     files record ``base: apf``) fly on top of the APF, those that record ``observe_base`` also see its action, those
     that record ``observe_escape`` see the escape state of an APF stepped along their flight, and those that record
-    ``residual_from_step`` add their correction from that step on; a run's policies must agree on all four."""
+    ``residual_from_step`` add their correction from that step on; a run's policies must agree on all four.
+    ``ensemble``: more policies for the same UAVs (other runs'); each UAV then flies the mean of its policies' mean
+    actions (:class:`formation.policies.EnsemblePolicies`), and all of them must agree."""
+    members = [policies, *(ensemble or [])]
+    if any(sorted(m) != sorted(policies) for m in members):
+        raise PolicyError("an ensemble's runs must have policies for the same UAVs")
+    every = [p for m in members for p in m.values()]
+    if len(members) > 1 and len({architecture(p) for p in every}) > 1:
+        raise PolicyError("an ensemble's policies must share one architecture (layers, memory size)")
+
     def agreed(key: str, mix: str):
-        values = {p.get(key) for p in policies.values()}
+        values = {p.get(key) for p in every}
         if len(values) > 1:
             raise PolicyError(f"{mix}: they come from different runs")
         return values.pop() if values else None
@@ -910,7 +922,7 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[Fore
     observe = bool(agreed("observe_base", "some policies observe their base's action and some do not"))
     escape = bool(agreed("observe_escape", "some policies observe the APF's escape state and some do not"))
     from_step = int(agreed("residual_from_step", "the policies start their corrections at different steps") or 0)
-    grids = {json.dumps(p.get("observe_route"), sort_keys=True) for p in policies.values()}
+    grids = {json.dumps(p.get("observe_route"), sort_keys=True) for p in every}
     if len(grids) > 1:
         raise PolicyError("some policies observe the route, or a route of another grid, and some do not: they come "
                           "from different runs")
@@ -922,7 +934,9 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict]) -> Callable[[Fore
         pilots = Pilots(sim.num_uavs, apf, base=base, observe_base=observe, base_from_step=from_step,
                         monitor=escape_monitor(cfg, escape, sim.num_envs, sim.device, sim.compile, base),
                         route=Route(cfg.env, sim.num_envs, sim.num_uavs, sim.device, grid) if grid else None)
-        if policies:
+        if policies and len(members) > 1:
+            pilots.assign(sorted(policies), EnsemblePolicies(members, sim.device, observe=pilots.observations))
+        elif policies:
             pilots.assign(sorted(policies), FrozenPolicies(policies, sim.device, observe=pilots.observations))
         return pilots
 

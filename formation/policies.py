@@ -194,6 +194,12 @@ def policy_forward(policy: dict, obs: torch.Tensor, hidden: torch.Tensor | None 
     return (x, hidden) if "gru" in policy else x
 
 
+def architecture(policy: dict) -> tuple:
+    """What policies must share to be stacked in one batched pass: layer shapes, activation, memory size."""
+    return (tuple(tuple(w.shape) for w in policy["weights"]), policy["activation"],
+            tuple(policy["gru"]["weight_hh"].shape) if "gru" in policy else None)
+
+
 class FrozenPolicies:
     """Flies UAVs ``uavs`` with their frozen policies, all evaluated in one batched pass per layer."""
 
@@ -207,12 +213,9 @@ class FrozenPolicies:
             raise ValueError("FrozenPolicies needs at least one policy")
         self.uavs = sorted(policies)
         stack = [policies[u] for u in self.uavs]
-        shapes = {tuple(tuple(w.shape) for w in p["weights"]) for p in stack}
-        activations = {p["activation"] for p in stack}
-        memory = {tuple(p["gru"]["weight_hh"].shape) if "gru" in p else None for p in stack}
-        if len(shapes) != 1 or len(activations) != 1 or len(memory) != 1:
+        if len({architecture(p) for p in stack}) != 1:
             raise ValueError("frozen policies must share one architecture to be stacked")
-        self.activation = _ACTIVATIONS[activations.pop()]
+        self.activation = _ACTIVATIONS[stack[0]["activation"]]
         self.observe = observe
         self.obs_dim = policy_obs_dim(stack[0])
         self.weights = [torch.stack([p["weights"][i] for p in stack]).transpose(1, 2).contiguous().to(device)
@@ -224,7 +227,7 @@ class FrozenPolicies:
                             + torch.tensor([p["obs_eps"] for p in stack], device=device).view(-1, 1, 1))
         self.gru = None  # stacked GRU weights, transposed for baddbmm: (P, in, 3H), biases (P, 1, 3H)
         self.hidden: torch.Tensor | None = None  # (P, E, H), allocated at the first step
-        if memory != {None}:
+        if "gru" in stack[0]:
             self.gru = {k: torch.stack([p["gru"][k] for p in stack]).to(device) for k in stack[0]["gru"]}
             for k in ("weight_ih", "weight_hh"):
                 self.gru[k] = self.gru[k].transpose(1, 2).contiguous()
@@ -263,3 +266,29 @@ class FrozenPolicies:
     def reset(self, env_ids: torch.Tensor) -> None:
         if self.hidden is not None:
             self.hidden[:, env_ids] = 0.0
+
+
+class EnsemblePolicies(FrozenPolicies):
+    """Flies UAVs with the mean of the mean actions of K frozen policies each (K runs' policies for the same UAVs,
+    one architecture), all K x N evaluated in one batched pass per layer, each with its own hidden state."""
+
+    name = "ensemble"
+
+    def __init__(self, members: list[dict[int, dict]], device: torch.device | str,
+                 observe: Callable[[ForestSim], torch.Tensor] | None = None):
+        uavs = sorted(members[0]) if members else []
+        if not uavs or any(sorted(m) != uavs for m in members):
+            raise ValueError("an ensemble's members need policies for the same UAVs")
+        super().__init__({k * len(uavs) + j: m[u] for k, m in enumerate(members) for j, u in enumerate(uavs)},
+                         device, observe)
+        self.uavs, self.members = uavs, len(members)
+
+    def act(self, sim: ForestSim) -> torch.Tensor:
+        actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
+        obs = (sim.obs if self.observe is None else self.observe(sim))[:, self.uavs].transpose(0, 1)
+        if obs.shape[-1] != self.obs_dim:
+            raise PolicyError(f"the frozen policies take {self.obs_dim}-dim observations, they were given "
+                              f"{obs.shape[-1]} (policies that observe their base need Pilots.observations)")
+        each = self.forward(obs.repeat(self.members, 1, 1))  # (K N, E, 3), member-major
+        actions[:, self.uavs] = each.view(self.members, len(self.uavs), *each.shape[1:]).mean(0).transpose(0, 1)
+        return actions

@@ -13,7 +13,7 @@ import re
 import subprocess
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
@@ -51,6 +51,9 @@ class EvaluateConfig(Config):
     """Who flies every UAV: apf, ppo (a trained run's policies, needs ``run``) or hover."""
     run: str | None = None
     """A finished training run dir, for controller=ppo."""
+    ensemble: list[str] = field(default_factory=list)
+    """More finished training runs of run's task, for controller=ppo: every UAV flies the mean of the mean actions
+    of run's policy and theirs (ours; empty: run's policies alone)."""
     overwrite: bool = False
     """Allow writing into a run dir that already holds results (they are replaced)."""
 

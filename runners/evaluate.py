@@ -105,12 +105,41 @@ def run_env(run_dir: Path, cfg: Config, overrides: list[str], apf: bool = False)
     return cfg
 
 
-def pilots_for(cfg: Config, controller: str, run_dir: Path | None = None) -> PilotsFactory:
-    """The pilots factory for ``controller``: every UAV flown by it."""
+def ensemble_policies(run_dir: Path, cfg: Config, ensemble: list[str]) -> list[dict[int, dict]]:
+    """The policies of each run of ``ensemble`` (``controller=ppo ensemble=[DIR, ...]``), each trained on run_dir's
+    task (the same env group: the policies of an ensemble learned one task)."""
+    own = _trained_env(run_dir)
+    members = []
+    for other in map(Path, ensemble):
+        theirs = _trained_env(other)
+        differ = sorted(k for k in set(own) | set(theirs) if own.get(k) != theirs.get(k))
+        if differ:
+            raise ConfigError("ensemble", f"{other} was trained on another task than {run_dir} (env.{differ[0]})")
+        members.append(run_policies(other, cfg))
+    return members
+
+
+def _trained_env(run_dir: Path) -> dict:
+    path = run_dir / "config.yaml"
+    if not path.is_file():
+        raise ConfigError("ensemble", f"{run_dir} has no config.yaml: not a training run dir")
+    return OmegaConf.to_container(OmegaConf.load(path).get("env", {}))
+
+
+def pilots_for(cfg: Config, controller: str, run_dir: Path | None = None, ensemble: list[str] | None = None
+               ) -> PilotsFactory:
+    """The pilots factory for ``controller``: every UAV flown by it (with ``ensemble``, the mean of those runs'
+    policies and run_dir's)."""
+    if ensemble and controller != "ppo":
+        raise ConfigError("ensemble", f"is for controller=ppo, not {controller}")
     if controller == "ppo":
         if run_dir is None:
             raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
-        return make_frozen_pilots(cfg, run_policies(run_dir, cfg))
+        members = ensemble_policies(run_dir, cfg, ensemble or [])
+        try:
+            return make_frozen_pilots(cfg, run_policies(run_dir, cfg), members)
+        except PolicyError as err:
+            raise ConfigError("ensemble", str(err)) from err
     if controller == "apf":
         return make_frozen_pilots(cfg, {})  # no policies: every UAV flies the APF
     if controller == "hover":
@@ -167,10 +196,10 @@ def run_logged(cfg: Config, factory: PilotsFactory, out_dir: Path | None, config
 
 
 def evaluate(cfg: Config, controller: str, run_dir: Path | None = None, out_dir: Path | None = None,
-             config_yaml: str = "") -> tuple[list[dict], dict]:
+             config_yaml: str = "", ensemble: list[str] | None = None) -> tuple[list[dict], dict]:
     """Run the evaluation of ``controller`` and return its rows and metrics (rollout logs into ``out_dir``)."""
     host.apply(cfg.sim)
-    rows = run_logged(cfg, pilots_for(cfg, controller, run_dir), out_dir, config_yaml)
+    rows = run_logged(cfg, pilots_for(cfg, controller, run_dir, ensemble), out_dir, config_yaml)
     metrics = summarize(rows, cfg.eval.seed, cfg.env.dt)
     metrics.update(controller=controller, split=cfg.eval.split)
     return rows, metrics
@@ -185,7 +214,7 @@ def task(dcfg: DictConfig) -> dict:
                 raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
         if run_dir is not None and cfg.controller in ("ppo", "apf"):
             cfg = run_env(run_dir, cfg, list(HydraConfig.get().overrides.task), apf=cfg.controller == "apf")
-        factory_check = pilots_for(cfg, cfg.controller, run_dir)  # fails early on a bad run dir
+        factory_check = pilots_for(cfg, cfg.controller, run_dir, cfg.ensemble)  # fails early on a bad run dir
         del factory_check
     except ConfigError as err:
         common.fail(str(err))
@@ -195,7 +224,7 @@ def task(dcfg: DictConfig) -> dict:
         common.fail(f"{out_dir} already holds results ({held[0]}): pass overwrite=true to replace them, or give "
                     "another hydra.run.dir=")
     flown = flown_config(dcfg, cfg)
-    rows, metrics = evaluate(cfg, cfg.controller, run_dir, out_dir, flown)
+    rows, metrics = evaluate(cfg, cfg.controller, run_dir, out_dir, flown, cfg.ensemble)
     metrics["git_commit"] = common.git_commit()
     write_results(out_dir, rows, metrics)
     tmp = out_dir / "config.yaml.tmp"
@@ -218,11 +247,13 @@ def precheck_run(cfg: Config) -> None:
     if cfg.controller == "apf" and cfg.run:
         run_env(Path(cfg.run), cfg, [], apf=True)
     if cfg.controller != "ppo":
+        if cfg.ensemble:
+            raise ConfigError("ensemble", f"is for controller=ppo, not {cfg.controller}")
         return
     if not cfg.run:
         raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
     run_dir = Path(cfg.run)
-    run_policies(run_dir, run_env(run_dir, cfg, []))
+    pilots_for(run_env(run_dir, cfg, []), "ppo", run_dir, cfg.ensemble)
 
 
 if __name__ == "__main__":

@@ -90,6 +90,39 @@ def test_recurrent_frozen_policies_keep_a_hidden_state_per_env_and_forget_it_on_
                 assert (frozen.hidden[:, [3, 7]] == 0).all() and (frozen.hidden[:, 0] != 0).all()
 
 
+def test_an_ensemble_flies_the_mean_of_its_members_actions_each_with_its_own_memory():
+    """``EnsemblePolicies`` (``runners/evaluate.py ensemble=[...]``): each UAV's action is the mean of its K policies'
+    mean actions, each policy keeping its own hidden state through steps and resets, in one batched pass."""
+    from formation.policies import EnsemblePolicies
+
+    torch.manual_seed(2)
+    uavs, envs = [0, 2], 12
+    members = [{u: policy_from_actor(make_actor(33, normalize=True, rnn_hidden_dim=8), "relu") for u in uavs}
+               for _ in range(3)]
+    ensemble = EnsemblePolicies(members, "cpu")
+    sim = ForestSim(EnvConfig(num_uavs=3), RewardConfig(), num_envs=envs, seed=0)
+    sim.reset()
+    hidden = {(k, u): None for k in range(3) for u in uavs}
+    with torch.inference_mode():
+        for t in range(5):
+            acted = ensemble.act(sim)
+            assert (acted[:, 1] == 0).all()  # UAV 1 has no policy here
+            for u in uavs:
+                each = []
+                for k, member in enumerate(members):
+                    out, hidden[k, u] = policy_forward(member[u], sim.obs[:, u], hidden[k, u])
+                    each.append(out)
+                torch.testing.assert_close(acted[:, u], torch.stack(each).mean(0), atol=1e-5, rtol=1e-5)
+            if t == 1:
+                ensemble.reset(torch.tensor([4]))
+                for key in hidden:
+                    hidden[key] = hidden[key].clone()
+                    hidden[key][4] = 0.0
+            sim.step(acted.clamp(-0.4, 0.4))
+    with pytest.raises(ValueError, match="same UAVs"):
+        EnsemblePolicies([members[0], {0: members[1][0]}], "cpu")
+
+
 def test_policy_files_load_safely_and_reject_the_wrong_task(tmp_path):
     policy = policy_from_actor(make_actor(33, True), "relu")
     save_policy(policy, tmp_path / "p.pt")
@@ -1437,23 +1470,32 @@ def test_init_run_refuses_what_does_not_fit(tmp_path):
     assert not (tmp_path / "run").exists()  # refused before any work
 
 
+def _tiny_run(run_dir: Path, mode: str, seed: int = 0, **env) -> Path:
+    """A finished tiny training run of 2 UAVs in ``run_dir``, with the config.yaml runners/run.py writes."""
+    from formation.chain import ChainTrainer
+
+    cfg = TrainConfig(seed=seed)
+    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
+    for key, value in env.items():
+        setattr(cfg.env, key, value)
+    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, 128, 0
+    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
+    ChainTrainer(cfg, run_dir, progress=False).run()
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    return run_dir
+
+
 @pytest.mark.parametrize("mode", ["simultaneous_shared", "chain"])
 def test_a_shared_policy_flies_a_formation_of_any_size_and_per_uav_policies_refuse_one(mode, tmp_path):
     """A shared policy's observation (SPEC 3) does not depend on the number of UAVs, so ``runners/evaluate.py``
     flies its run's one policy in every UAV of a formation of another ``env.num_uavs``; a run of one policy per UAV
     stops with one line naming env.num_uavs and exit 2."""
-    from formation.chain import ChainTrainer, make_frozen_pilots
+    from formation.chain import make_frozen_pilots
     from formation.config import Config, ConfigError
     from formation.evaluate import run_episodes
     from runners.evaluate import run_env, run_policies
 
-    cfg = TrainConfig()
-    cfg.env.num_uavs, cfg.env.max_steps = 2, 30
-    cfg.chain.mode, cfg.chain.rounds, cfg.chain.steps_per_stage, cfg.chain.stage_eval_episodes = mode, 0, 128, 0
-    cfg.ppo.num_envs, cfg.ppo.num_steps_per_env = 16, 8
-    run_dir = tmp_path / mode
-    ChainTrainer(cfg, run_dir, progress=False).run()
-    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    run_dir = _tiny_run(tmp_path / mode, mode)
     assert set(run_policies(run_dir, run_env(run_dir, Config(), []))) == {0, 1}
     four = run_env(run_dir, Config(), ["env.num_uavs=4"])
     four.eval.episodes, four.eval.batch_size, four.eval.progress = 3, 3, False
@@ -1474,3 +1516,28 @@ def test_a_shared_policy_flies_a_formation_of_any_size_and_per_uav_policies_refu
                                                                               strict=True))
     rows = run_episodes(four, make_frozen_pilots(four, policies))
     assert len(rows) == 3 and all(r["steps"] >= 1 for r in rows)
+
+
+def test_an_ensemble_of_runs_is_checked_and_flies_the_mean_of_their_policies(tmp_path):
+    """``runners/evaluate.py controller=ppo run=A ensemble=[B, ...]``: a run beside itself flies as it does alone,
+    another seed's run changes the flight, and a run of another task, another architecture or another controller is
+    one line and exit 2."""
+    from formation.config import Config, ConfigError
+    from runners.evaluate import evaluate, run_env
+
+    a, b = _tiny_run(tmp_path / "a", "chain"), _tiny_run(tmp_path / "b", "chain", seed=1)
+    other = _tiny_run(tmp_path / "other", "chain", num_trees=20)
+    cfg = run_env(a, Config(), [])
+    cfg.eval.episodes, cfg.eval.batch_size, cfg.eval.progress, cfg.env.max_steps = 6, 6, False, 30
+    alone = evaluate(cfg, "ppo", a)[0]
+    assert evaluate(cfg, "ppo", a, ensemble=[str(a)])[0] == alone  # (x + x) / 2 is x to the bit
+    paths = [[r["path_cost"] for r in rows] for rows in (alone, evaluate(cfg, "ppo", a, ensemble=[str(b)])[0])]
+    assert paths[0] != paths[1]
+    with pytest.raises(ConfigError, match="another task") as err:
+        evaluate(cfg, "ppo", a, ensemble=[str(other)])
+    assert err.value.key == "ensemble"
+    for args, message in ((["controller=apf", f"ensemble=[{b}]"], "is for controller=ppo"),
+                          (["controller=ppo", f"run={a}", f"ensemble=[{other}]"], "trained on another task")):
+        ev = subprocess.run([sys.executable, str(ROOT / "runners" / "evaluate.py"), *args, "eval.episodes=3",
+                             f"hydra.run.dir={tmp_path / 'ev'}"], capture_output=True, text=True, timeout=300)
+        assert ev.returncode == 2 and len(ev.stderr.strip().splitlines()) == 1 and message in ev.stderr, ev.stderr
