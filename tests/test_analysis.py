@@ -602,3 +602,37 @@ def test_stage_tables_read_each_stage_dir_in_stage_order_and_mark_the_kept_score
     assert [(e["stage"], e["round"], e["uav"], e["first_episode"], e["kept_iteration"]) for e in evals] == expected
     assert [(s["stage"], s["iteration"], s["kept"]) for s in scores] == [(2, 0, True), (2, 19, False), (10, 0, False),
                                                                          (10, 19, True)]
+
+
+def test_paired_compares_evaluations_of_the_same_episodes_and_refuses_others(tmp_path, capsys):
+    """``python -m analysis.paired REF A``: A's success with Wilson's interval and its difference against REF with
+    Newcombe's paired interval from the episodes each alone flew to success; other episodes: one line, exit 2."""
+    from analysis import paired
+    from formation.metrics import wilson
+
+    def write(name: str, successes: list[bool], seed: int = 3) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        rows = [{"episode": i, "seed": seed, "split": "eval", "success": s, "collision": "none" if s else "tree",
+                 "timeout": False} for i, s in enumerate(successes)]
+        (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return d
+
+    rng = np.random.default_rng(0)
+    ref_ok, a_ok = rng.random(200) < 0.8, rng.random(200) < 0.9
+    ref, a = write("ref", ref_ok.tolist()), write("a", a_ok.tolist())
+    rows = paired.table({"ref": paired.episodes(ref), "a": paired.episodes(a)})
+    both, wins, losses = int((a_ok & ref_ok).sum()), int((a_ok & ~ref_ok).sum()), int((~a_ok & ref_ok).sum())
+    assert tuple(rows.loc[1, ["diff", "diff_lo", "diff_hi"]]) == stats.newcombe_paired(
+        both, wins, losses, 200 - both - wins - losses)
+    assert (rows.loc[1, "wins"], rows.loc[1, "losses"]) == (wins, losses) and rows.loc[0, "diff"] == 0.0
+    assert tuple(rows.loc[1, ["success_lo", "success_hi"]]) == tuple(wilson(int(a_ok.sum()), 200))
+    assert paired.main([str(ref), str(a), "--names", "APF", "policy", "--out", str(tmp_path / "t.md")]) == 0
+    assert "| policy |" in capsys.readouterr().out and "| policy |" in (tmp_path / "t.md").read_text()
+    other = write("other", a_ok.tolist(), seed=4)
+    for argv, message in (([str(ref), str(other)], "flew other episodes"), ([str(ref), str(tmp_path)], "no episodes"),
+                          ([str(ref), str(a), "--names", "x"], "--names")):
+        proc = subprocess.run([sys.executable, "-m", "analysis.paired", *argv], capture_output=True, text=True,
+                              cwd=ROOT, timeout=120)
+        assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr, \
+            proc.stderr
