@@ -636,3 +636,38 @@ def test_paired_compares_evaluations_of_the_same_episodes_and_refuses_others(tmp
                               cwd=ROOT, timeout=120)
         assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr, \
             proc.stderr
+
+
+def test_ensemble_flies_an_arms_seeds_as_one_policy_and_pairs_it_with_each_seed_and_the_apf(sweep, tmp_path):
+    """``results/ensemble.sh`` on a results/-like folder of two training seeds: one evaluation of the ensemble on the
+    episodes the seeds flew, and ``paired.md`` with the APF, each seed and the ensemble, whose differences are
+    Newcombe's on the episodes; one seed, or an eval seed without the seeds' evaluations: one line, exit 2."""
+    src, out = tmp_path / "results", tmp_path / "ensemble"
+    for job in sorted(p for p in sweep.iterdir() if (p / "run.json").exists()):
+        meta = json.loads((job / "run.json").read_text())
+        if "experiment=paper" in meta["overrides"]:
+            shutil.copytree(job, src / "chain_paper" / ("" if meta["seed"] == 0 else f"seed{meta['seed']}"))
+    seed = json.loads((src / "chain_paper" / "eval" / "ppo" / "metrics.json").read_text())["seed"]
+    env = {**os.environ, "PY": sys.executable, "SRC": str(src), "OUT": str(out), "RUNS": str(tmp_path / "runs"),
+           "ARMS": "chain_paper", "SEEDS": "0 1", "EVAL_SEEDS": str(seed), "TRAIN_EVAL_SEED": str(seed),
+           "EPISODES": "8", "ARGS": "eval.batch_size=8 sim.compile=off sim.threads=1"}
+    script = str(ROOT / "results" / "ensemble.sh")
+    proc = subprocess.run(["bash", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    dst = out / f"eval_seed{seed}" / "chain_paper"
+    m = json.loads((dst / "metrics.json").read_text())
+    assert (m["seed"], m["episodes"], m["controller"]) == (seed, 8, "ppo")
+    assert yaml.safe_load((dst / "config.yaml").read_text())["ensemble"] == [str(src / "chain_paper" / "seed1")]
+    lines = [r for r in (dst / "paired.md").read_text().splitlines() if r.startswith("| ") and "---" not in r][1:]
+    assert [r.split(" | ")[0] for r in lines] == ["| APF", "| seed 0", "| seed 1", "| ensemble"]
+    a, b = (np.array([json.loads(line)["success"] for line in p.read_text().splitlines()])
+            for p in (dst / "episodes.jsonl", src / "chain_paper" / "eval" / "apf" / "episodes.jsonl"))
+    diff, lo, hi = stats.newcombe_paired(*[int(x.sum()) for x in (a & b, a & ~b, ~a & b, ~a & ~b)])
+    assert f"{100 * diff:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]" in lines[-1]
+    for more, line in (({"SEEDS": "0"}, "error: SEEDS: an ensemble needs two training seeds or more, got '0'"),
+                       ({"EVAL_SEEDS": "7"}, f"error: {src}/confirm/eval_seed7/chain_paper/eval: no evaluation of "
+                                             "eval seed 7 (EVAL_SEED=7 ARMS=chain_paper bash results/confirm.sh "
+                                             "first)")):
+        bad = subprocess.run(["bash", script], cwd=ROOT, env={**env, **more}, capture_output=True, text=True,
+                             timeout=60)
+        assert bad.returncode == 2 and bad.stderr.strip() == line, bad.stderr
