@@ -254,13 +254,17 @@ class FrozenPolicies:
                 x = self.activation(x)
         return x
 
-    def act(self, sim: ForestSim) -> torch.Tensor:
-        actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
+    def observations(self, sim: ForestSim) -> torch.Tensor:
+        """The observations (U, E, obs_dim) of the UAVs these policies fly, UAV-major."""
         obs = (sim.obs if self.observe is None else self.observe(sim))[:, self.uavs].transpose(0, 1)
         if obs.shape[-1] != self.obs_dim:
             raise PolicyError(f"the frozen policies take {self.obs_dim}-dim observations, they were given "
                               f"{obs.shape[-1]} (policies that observe their base need Pilots.observations)")
-        actions[:, self.uavs] = self.forward(obs).transpose(0, 1)
+        return obs
+
+    def act(self, sim: ForestSim) -> torch.Tensor:
+        actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
+        actions[:, self.uavs] = self.forward(self.observations(sim)).transpose(0, 1)
         return actions
 
     def reset(self, env_ids: torch.Tensor) -> None:
@@ -285,10 +289,6 @@ class EnsemblePolicies(FrozenPolicies):
 
     def act(self, sim: ForestSim) -> torch.Tensor:
         actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
-        obs = (sim.obs if self.observe is None else self.observe(sim))[:, self.uavs].transpose(0, 1)
-        if obs.shape[-1] != self.obs_dim:
-            raise PolicyError(f"the frozen policies take {self.obs_dim}-dim observations, they were given "
-                              f"{obs.shape[-1]} (policies that observe their base need Pilots.observations)")
-        each = self.forward(obs.repeat(self.members, 1, 1))  # (K N, E, 3), member-major
+        each = self.forward(self.observations(sim).repeat(self.members, 1, 1))  # (K N, E, 3), member-major
         actions[:, self.uavs] = each.view(self.members, len(self.uavs), *each.shape[1:]).mean(0).transpose(0, 1)
         return actions
