@@ -414,7 +414,7 @@ def test_evaluation_pointed_at_a_bad_run_dir(damage, needle, trained, tmp_path, 
 
 @pytest.mark.parametrize(("override", "needle"), [
     ("env.obs_trees=4", "expects 33-dim observations, the task gives 27"),
-    ("env.num_uavs=4", "was trained with 3 UAVs, the task has 4"),
+    ("env.num_uavs=4", "trained one policy per UAV of 3: only a run of one shared policy"),
 ])
 def test_evaluation_with_policies_for_another_task(override, needle, trained, tmp_path):
     code, _, err = finish(start("evaluate.py", ["controller=ppo", f"run={trained}", override, "eval.episodes=2",
