@@ -47,7 +47,6 @@ from formation.policies import (
     EnsemblePolicies,
     FrozenPolicies,
     PolicyError,
-    architecture,
     check_policy_fits,
     load_actor_from_policy,
     load_policy,
@@ -55,6 +54,7 @@ from formation.policies import (
     policy_obs_dim,
     save_atomic,
     save_policy,
+    stacking_problem,
 )
 from formation.rollouts import TrainingRecorder, World, run_metadata
 from formation.sim import ForestSim
@@ -906,11 +906,10 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict], ensemble: list[di
     ``ensemble``: more policies for the same UAVs (other runs'); each UAV then flies the mean of its policies' mean
     actions (:class:`formation.policies.EnsemblePolicies`), and all of them must agree."""
     members = [policies, *(ensemble or [])]
-    if any(sorted(m) != sorted(policies) for m in members):
-        raise PolicyError("an ensemble's runs must have policies for the same UAVs")
+    problem = stacking_problem(members) if len(members) > 1 else None
+    if problem:
+        raise PolicyError(problem)  # here, before any simulator is built
     every = [p for m in members for p in m.values()]
-    if len(members) > 1 and len({architecture(p) for p in every}) > 1:
-        raise PolicyError("an ensemble's policies must share one architecture (layers, memory size)")
 
     def agreed(key: str, mix: str):
         values = {p.get(key) for p in every}

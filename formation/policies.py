@@ -200,6 +200,17 @@ def architecture(policy: dict) -> tuple:
             tuple(policy["gru"]["weight_hh"].shape) if "gru" in policy else None)
 
 
+def stacking_problem(members: list[dict[int, dict]]) -> str | None:
+    """Why K sets of policies (one per run, UAV -> policy) cannot fly in one batched pass, or None where they can:
+    every set for the same UAVs, every policy of one :func:`architecture`."""
+    uavs = sorted(members[0]) if members else []
+    if any(sorted(m) != uavs for m in members):
+        return "an ensemble's members need policies for the same UAVs"
+    if len({architecture(p) for m in members for p in m.values()}) > 1:
+        return "frozen policies must share one architecture to be stacked"
+    return None
+
+
 class FrozenPolicies:
     """Flies UAVs ``uavs`` with their frozen policies, all evaluated in one batched pass per layer."""
 
@@ -213,8 +224,9 @@ class FrozenPolicies:
             raise ValueError("FrozenPolicies needs at least one policy")
         self.uavs = sorted(policies)
         stack = [policies[u] for u in self.uavs]
-        if len({architecture(p) for p in stack}) != 1:
-            raise ValueError("frozen policies must share one architecture to be stacked")
+        problem = stacking_problem([policies])
+        if problem:
+            raise ValueError(problem)
         self.activation = _ACTIVATIONS[stack[0]["activation"]]
         self.observe = observe
         self.obs_dim = policy_obs_dim(stack[0])
@@ -281,8 +293,9 @@ class EnsemblePolicies(FrozenPolicies):
     def __init__(self, members: list[dict[int, dict]], device: torch.device | str,
                  observe: Callable[[ForestSim], torch.Tensor] | None = None):
         uavs = sorted(members[0]) if members else []
-        if not uavs or any(sorted(m) != uavs for m in members):
-            raise ValueError("an ensemble's members need policies for the same UAVs")
+        problem = stacking_problem(members) if uavs else "an ensemble needs at least one policy"
+        if problem:
+            raise ValueError(problem)
         super().__init__({k * len(uavs) + j: m[u] for k, m in enumerate(members) for j, u in enumerate(uavs)},
                          device, observe)
         self.uavs, self.members = uavs, len(members)

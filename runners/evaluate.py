@@ -207,15 +207,7 @@ def evaluate(cfg: Config, controller: str, run_dir: Path | None = None, out_dir:
 
 def task(dcfg: DictConfig) -> dict:
     try:
-        cfg = common.check_config(dcfg)
-        run_dir = Path(cfg.run) if cfg.run else None
-        if cfg.controller == "ppo":
-            if run_dir is None:
-                raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
-        if run_dir is not None and cfg.controller in ("ppo", "apf"):
-            cfg = run_env(run_dir, cfg, list(HydraConfig.get().overrides.task), apf=cfg.controller == "apf")
-        factory_check = pilots_for(cfg, cfg.controller, run_dir, cfg.ensemble)  # fails early on a bad run dir
-        del factory_check
+        cfg, run_dir = checked_task(common.check_config(dcfg), list(HydraConfig.get().overrides.task))
     except ConfigError as err:
         common.fail(str(err))
     out_dir = Path(HydraConfig.get().runtime.output_dir)
@@ -241,19 +233,21 @@ def flown_config(dcfg: DictConfig, cfg: Config) -> str:
     return OmegaConf.to_yaml(flown)
 
 
+def checked_task(cfg: Config, overrides: list[str]) -> tuple[Config, Path | None]:
+    """The config an evaluation flies and its run dir: with ``run=`` (controller ppo or apf) the run's own task, then
+    ``overrides``' env.* keys; ConfigError where the controller cannot fly it (controller=ppo needs a run dir with
+    a config and every policy, an ensemble runs of that task; controller=apf with a run dir flies that run's task and
+    APF, so the dir needs its config)."""
+    run_dir = Path(cfg.run) if cfg.run else None
+    if run_dir is not None and cfg.controller in ("ppo", "apf"):
+        cfg = run_env(run_dir, cfg, overrides, apf=cfg.controller == "apf")
+    pilots_for(cfg, cfg.controller, run_dir, cfg.ensemble)  # builds no simulator: fails early on a bad run dir
+    return cfg, run_dir
+
+
 def precheck_run(cfg: Config) -> None:
-    """Before Hydra starts: controller=ppo needs a run dir with a config and every policy; controller=apf with a
-    run dir flies that run's task and APF, so the dir needs its config."""
-    if cfg.controller == "apf" and cfg.run:
-        run_env(Path(cfg.run), cfg, [], apf=True)
-    if cfg.controller != "ppo":
-        if cfg.ensemble:
-            raise ConfigError("ensemble", f"is for controller=ppo, not {cfg.controller}")
-        return
-    if not cfg.run:
-        raise ConfigError("run", "controller=ppo needs run=<a training run dir>")
-    run_dir = Path(cfg.run)
-    pilots_for(run_env(run_dir, cfg, []), "ppo", run_dir, cfg.ensemble)
+    """Before Hydra starts: :func:`checked_task` on the composed config (its env.* keys, not yet the run's)."""
+    checked_task(cfg, [])
 
 
 if __name__ == "__main__":
