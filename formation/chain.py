@@ -436,6 +436,9 @@ class ChainTrainer:
                 selection.score(runner, 0)  # the stage's start: the imitated actor or the previous round's policy
         if remaining > 0:
             runner.current_learning_iteration = done_before
+            # rsl-rl stores the git diff of the checkout; a git that may not write the index (GIT_OPTIONAL_LOCKS=0)
+            # cannot leave .git/index.lock behind when a run is killed while it asks
+            os.environ.setdefault("GIT_OPTIONAL_LOCKS", "0")
             with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl announces where it stores the git diff
                 runner.learn(remaining)
         bar.close()
