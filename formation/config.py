@@ -86,6 +86,10 @@ class EnvConfig:
     """Tree slots in the observation (paper: k = 6)."""
     normalize_dir: bool = False
     """Normalise the observation's direction-to-target to unit length (ours; paper: off)."""
+    observed_tree_radius: float | None = None
+    """The tree radius the observation shows, m (ours): each seen tree's vector is lengthened by this less
+    ``tree_radius``, so the gap to its surface reads as it would round a tree of this radius; null: the vector to
+    the axis (SPEC 3). For flying a policy among trees of another size than it was trained among."""
     ground_collision: bool = True
     """Flying below z = uav_radius is a collision (ours: the paper has no ground plane)."""
 
@@ -459,6 +463,11 @@ def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
         raise ConfigError(key, f"unknown value {value!r}; choose one of {', '.join(choices)}")
 
 
+def observed_tree_shift(env: EnvConfig) -> float:
+    """m added to the length of every seen tree's vector in the observation (``env.observed_tree_radius``)."""
+    return 0.0 if env.observed_tree_radius is None else env.observed_tree_radius - env.tree_radius
+
+
 def validate_env(env: EnvConfig, prefix: str = "env") -> None:
     """Raise :class:`ConfigError` on the first impossible value of ``env``."""
     if env.num_uavs < 1:
@@ -480,6 +489,8 @@ def validate_env(env: EnvConfig, prefix: str = "env") -> None:
     _range(f"{prefix}.forest_y", env.forest_y, strict=True)
     for key in ("target_dx", "target_dy", "target_dz"):
         _range(f"{prefix}.{key}", getattr(env, key))
+    if env.observed_tree_radius is not None:
+        _positive(f"{prefix}.observed_tree_radius", env.observed_tree_radius)
     _choice(f"{prefix}.pattern", env.pattern, PATTERNS)
     _choice(f"{prefix}.action_limit", env.action_limit, ACTION_LIMITS)
     min_spacing = 2 * env.uav_radius + 0.2

@@ -66,7 +66,8 @@ class ForestEnv(gym.Env):
     |---|---|
     | 0-2 | target minus position, m |
     | 3-8 | relative positions of the two nearest other UAVs, nearest first, m |
-    | 9-26 | vectors to the axes of up to 6 trees within 1.5 m, nearest first (zeros when absent), m |
+    | 9-26 | vectors to the axes of up to 6 trees within 1.5 m, nearest first (zeros when absent; lengthened by
+      ``env.observed_tree_radius - env.tree_radius`` where that is set), m |
     | 27-29 | current velocity (last executed action), m/s |
     | 30-32 | formation slot p_des minus position, m |
 

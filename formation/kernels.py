@@ -83,6 +83,8 @@ class ObsParams(NamedTuple):
     sense_radius: float
     """m."""
     normalize_dir: bool
+    tree_shift: float = 0.0
+    """m added to the length of every seen tree's vector (``observed_tree_radius - tree_radius``; 0: SPEC 3's)."""
 
 
 # ---------------------------------------------------------------------------------------------- layout
@@ -401,20 +403,33 @@ def _observe_t(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, tree
     k, n, e = near_x.shape
     seen = near_x * near_x + near_y * near_y <= op.sense_radius**2
     near_x, near_y = near_x * seen, near_y * seen
+    if op.tree_shift != 0.0:
+        near_x, near_y = _shift_trees(near_x, near_y, op.tree_shift)
     # (K, 3, N, E) -> (3 K, N, E), per tree slot dx, dy, 0
     tree_obs = torch.stack((near_x, near_y, torch.zeros_like(near_x)), dim=1).reshape(3 * k, n, e)
     form = leader.unsqueeze(1) + offsets - pos
     return ObsOut(torch.cat((direction, neighbours, tree_obs, vel, form), dim=0), tree_idx)
 
 
+def _shift_trees(dx: torch.Tensor, dy: torch.Tensor, shift: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Tree vectors (dx, dy) each lengthened by ``shift`` m along itself (shortened for a negative one, to no less
+    than zero); absent slots (zeros) stay zeros."""
+    dist = torch.sqrt(dx * dx + dy * dy)
+    scale = (dist + shift).clamp(min=0.0) / dist.clamp(min=1e-9) * (dist > 0)
+    return dx * scale, dy * scale
+
+
 def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: torch.Tensor, leader: torch.Tensor,
-            offsets: torch.Tensor, obs_trees: int, select: int, sense_radius: float, normalize_dir: bool) -> ObsOut:
+            offsets: torch.Tensor, obs_trees: int, select: int, sense_radius: float, normalize_dir: bool,
+            tree_shift: float = 0.0) -> ObsOut:
     """Observation ``[dir, nbr1, nbr2, obs_1..obs_K, vel, form]`` (SPEC 3) and the nearest-tree indices.
 
-    pos, vel, targets (E, N, 3); trees (E, T, 2); leader (E, 3); offsets (N, 3).
+    pos, vel, targets (E, N, 3); trees (E, T, 2); leader (E, 3); offsets (N, 3). ``tree_shift``: see
+    :class:`ObsParams`.
     """
     out = _observe_t(env_last(pos), env_last(vel), env_last(targets), env_last(trees), env_last(leader),
-                     env_last(offsets).unsqueeze(-1), ObsParams(obs_trees, select, sense_radius, normalize_dir))
+                     env_last(offsets).unsqueeze(-1),
+                     ObsParams(obs_trees, select, sense_radius, normalize_dir, tree_shift))
     return ObsOut(env_first(out.obs), env_first(out.tree_idx))
 
 

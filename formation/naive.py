@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 
 from formation import kernels
+from formation.config import observed_tree_shift
 from formation.kernels import BIG, ObsOut, StepOut, StepParams
 from formation.rewards import formation_keeping, obstacle_penalty, path_cost, velocity_sync
 from formation.sim import ForestSim, StepResult
@@ -48,7 +49,8 @@ def physics_step(pos: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor
 
 
 def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: torch.Tensor, leader: torch.Tensor,
-            offsets: torch.Tensor, obs_trees: int, select: int, sense_radius: float, normalize_dir: bool) -> ObsOut:
+            offsets: torch.Tensor, obs_trees: int, select: int, sense_radius: float, normalize_dir: bool,
+            tree_shift: float = 0.0) -> ObsOut:
     """:func:`kernels.observe` with sqrt distances and full sorts."""
     num_envs, num_uavs, _ = pos.shape
     direction = targets - pos
@@ -63,7 +65,10 @@ def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: 
     tree_dist = horizontal.norm(dim=-1)
     tree_idx = tree_dist.sort(dim=-1, stable=True).indices[..., :select]
     near = torch.gather(horizontal, 2, tree_idx[..., :obs_trees, None].expand(-1, -1, -1, 2))
-    near = near * (torch.gather(tree_dist, 2, tree_idx[..., :obs_trees]) <= sense_radius).unsqueeze(-1)
+    near_dist = torch.gather(tree_dist, 2, tree_idx[..., :obs_trees])
+    near = near * (near_dist <= sense_radius).unsqueeze(-1)
+    if tree_shift:
+        near = near * ((near_dist + tree_shift).clamp(min=0.0) / near_dist.clamp(min=1e-9)).unsqueeze(-1)
     tree_obs = torch.cat((near, torch.zeros_like(near[..., :1])), -1).view(num_envs, num_uavs, 3 * obs_trees)
     form = leader.unsqueeze(1) + offsets - pos
     return ObsOut(torch.cat((direction, neighbours, tree_obs, vel, form), dim=-1), tree_idx)
@@ -94,6 +99,6 @@ class NaiveForestSim(ForestSim):
                 self._next_episode += len(env_ids)
         cfg = self.env_cfg
         obs = observe(st.pos, st.vel, st.targets, st.trees, st.leader, self.offsets, cfg.obs_trees, self.select,
-                      cfg.sense_radius, cfg.normalize_dir)
+                      cfg.sense_radius, cfg.normalize_dir, observed_tree_shift(cfg))
         self.obs, st.tree_idx = obs.obs, obs.tree_idx
         return result

@@ -143,6 +143,9 @@ def observation(pos: np.ndarray, vel: np.ndarray, targets: np.ndarray, trees: np
             if dist > env.sense_radius or slot == env.obs_trees:
                 break
             tree_obs[3 * slot: 3 * slot + 2] = trees[idx] - pos[i][:2]
+            if env.observed_tree_radius is not None and dist > 0:  # the gap to the surface as round that radius
+                shown = max(dist + env.observed_tree_radius - env.tree_radius, 0.0)
+                tree_obs[3 * slot: 3 * slot + 2] *= shown / dist
             slot += 1
         form = leader + offsets[i] - pos[i]
         rows.append(np.concatenate([direction, neighbours, tree_obs, vel[i], form]))

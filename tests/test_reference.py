@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from formation import reference
-from formation.config import EnvConfig, RewardConfig
+from formation.config import ConfigError, EnvConfig, RewardConfig, validate_env
 from formation.kernels import CAUSES
 from formation.sim import PHANTOM, ForestSim
 
@@ -187,3 +187,40 @@ def test_non_finite_actions_fly_zero_and_end_the_episode():
     assert torch.equal(sim.state.pos, before)
     assert CAUSES[int(result.episode_cause[0])] == "invalid_action" and bool(result.done[0])
     assert not bool(result.done[1])
+
+
+@pytest.mark.parametrize("observed", [0.05, 0.35])
+def test_the_observed_tree_radius_moves_each_seen_tree_as_the_reference_does(observed):
+    """``env.observed_tree_radius`` lengthens (or shortens) each seen tree's vector by itself less the radius:
+    the batched observation, before and after a step, equals the reference's, and differs from SPEC 3's."""
+    rng = np.random.default_rng(11)
+    env = EnvConfig(num_uavs=4, num_trees=12, observed_tree_radius=observed)
+    plain = ForestSim(EnvConfig(num_uavs=4, num_trees=12), RewardConfig(), num_envs=32, auto_reset=False)
+    sim = ForestSim(env, RewardConfig(), num_envs=32, auto_reset=False)
+    pos, actions, trees, targets, leader, leader_target, vel = random_states(rng, 32, 4, 12)
+    for s in (sim, plain):
+        place(s, pos, trees, targets, leader, leader_target, vel)
+    trees_slots = slice(9, 9 + 3 * env.obs_trees)
+    assert not np.allclose(sim.obs[..., trees_slots].numpy(), plain.obs[..., trees_slots].numpy(), atol=1e-3)
+    sim.step(torch.as_tensor(actions, dtype=torch.float32))
+    for e in range(32):
+        ref = reference.observation(sim.state.pos[e].numpy(), sim.state.vel[e].numpy(), targets[e], trees[e],
+                                    sim.state.leader[e].numpy(), sim.offsets.numpy(), env)
+        assert_obs_close(sim.obs[e].numpy(), ref, env.obs_trees)
+
+
+def test_the_observed_tree_radius_by_hand():
+    """A UAV 0.5 m from the axis of a 0.1 m tree (a 0.4 m gap) sees it 0.6 m away when the observation shows 0.2 m
+    trees, 0.45 m away for 0.05 m ones; a tree out of sensing range stays an empty slot."""
+    for observed, length in ((None, 0.5), (0.2, 0.6), (0.05, 0.45)):
+        env = EnvConfig(num_uavs=1, num_trees=2, tree_radius=0.1, observed_tree_radius=observed)
+        sim = ForestSim(env, RewardConfig(), num_envs=1, auto_reset=False)
+        place(sim, [[[0.0, 0.0, 2.0]]], [[[0.3, 0.4], [3.0, 0.0]]])
+        first, second = sim.obs[0, 0, 9:12], sim.obs[0, 0, 12:15]
+        np.testing.assert_allclose(first.numpy(), [0.3 * length / 0.5, 0.4 * length / 0.5, 0.0], atol=1e-6)
+        assert second.abs().sum() == 0
+
+
+def test_an_observed_tree_radius_must_be_positive():
+    with pytest.raises(ConfigError, match="env.observed_tree_radius"):
+        validate_env(EnvConfig(observed_tree_radius=0.0))

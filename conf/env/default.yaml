@@ -55,5 +55,8 @@ sense_radius: 1.5
 obs_trees: 6
 # normalise the observation's direction-to-target to unit length, bool (ours; paper: off)
 normalize_dir: false
+# the tree radius the observation shows, m or null (ours; null: the vector to the tree's axis, SPEC 3): each seen
+# tree's vector is lengthened by this less tree_radius, as if the gap to its surface were round a tree of this size
+observed_tree_radius: null
 # flying below z = uav_radius is a collision, bool (ours: the paper has no ground plane)
 ground_collision: true
