@@ -86,6 +86,10 @@ class EnvConfig:
     """Tree slots in the observation (paper: k = 6)."""
     normalize_dir: bool = False
     """Normalise the observation's direction-to-target to unit length (ours; paper: off)."""
+    absent_neighbour: tuple[float, float, float] | None = None
+    """Where a UAV with fewer than two other UAVs sees the missing ones, m (ours): the first missing neighbour slot
+    holds a neighbour at this offset from the UAV's own formation slot, the second at minus it (neighbours holding
+    their slots either side of it); null: zeros (SPEC 3)."""
     observed_tree_radius: float | None = None
     """The tree radius the observation shows, m (ours): each seen tree's vector is lengthened by this less
     ``tree_radius``, so the gap to its surface reads as it would round a tree of this radius; null: the vector to
@@ -463,6 +467,11 @@ def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
         raise ConfigError(key, f"unknown value {value!r}; choose one of {', '.join(choices)}")
 
 
+def absent_neighbour(env: EnvConfig) -> tuple[float, float, float] | None:
+    """``env.absent_neighbour`` as a tuple of floats (a hashable constant of the observation), or None."""
+    return None if env.absent_neighbour is None else tuple(float(x) for x in env.absent_neighbour)
+
+
 def observed_tree_shift(env: EnvConfig) -> float:
     """m added to the length of every seen tree's vector in the observation (``env.observed_tree_radius``)."""
     return 0.0 if env.observed_tree_radius is None else env.observed_tree_radius - env.tree_radius
@@ -489,6 +498,9 @@ def validate_env(env: EnvConfig, prefix: str = "env") -> None:
     _range(f"{prefix}.forest_y", env.forest_y, strict=True)
     for key in ("target_dx", "target_dy", "target_dz"):
         _range(f"{prefix}.{key}", getattr(env, key))
+    if env.absent_neighbour is not None and (len(env.absent_neighbour) != 3
+                                             or not all(math.isfinite(x) for x in env.absent_neighbour)):
+        raise ConfigError(f"{prefix}.absent_neighbour", f"must be null or [x, y, z] in m, got {env.absent_neighbour}")
     if env.observed_tree_radius is not None:
         _positive(f"{prefix}.observed_tree_radius", env.observed_tree_radius)
     _choice(f"{prefix}.pattern", env.pattern, PATTERNS)

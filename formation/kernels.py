@@ -85,6 +85,8 @@ class ObsParams(NamedTuple):
     normalize_dir: bool
     tree_shift: float = 0.0
     """m added to the length of every seen tree's vector (``observed_tree_radius - tree_radius``; 0: SPEC 3's)."""
+    absent_neighbour: tuple[float, float, float] | None = None
+    """The offset from a UAV's slot of its first missing neighbour (the second at minus it); None: zeros."""
 
 
 # ---------------------------------------------------------------------------------------------- layout
@@ -388,7 +390,8 @@ def _observe_t(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, tree
     direction = targets - pos
     if op.normalize_dir:
         direction = direction / direction.norm(dim=0, keepdim=True).clamp(min=1e-6)
-    neighbours = _nearest_neighbours_t(pos)
+    form = leader.unsqueeze(1) + offsets - pos
+    neighbours = _nearest_neighbours_t(pos, form, op.absent_neighbour)
     hx = trees[0].unsqueeze(1) - pos[0]
     hy = trees[1].unsqueeze(1) - pos[1]
     d2 = hx * hx + hy * hy
@@ -407,7 +410,6 @@ def _observe_t(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, tree
         near_x, near_y = _shift_trees(near_x, near_y, op.tree_shift)
     # (K, 3, N, E) -> (3 K, N, E), per tree slot dx, dy, 0
     tree_obs = torch.stack((near_x, near_y, torch.zeros_like(near_x)), dim=1).reshape(3 * k, n, e)
-    form = leader.unsqueeze(1) + offsets - pos
     return ObsOut(torch.cat((direction, neighbours, tree_obs, vel, form), dim=0), tree_idx)
 
 
@@ -421,35 +423,41 @@ def _shift_trees(dx: torch.Tensor, dy: torch.Tensor, shift: float) -> tuple[torc
 
 def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: torch.Tensor, leader: torch.Tensor,
             offsets: torch.Tensor, obs_trees: int, select: int, sense_radius: float, normalize_dir: bool,
-            tree_shift: float = 0.0) -> ObsOut:
+            tree_shift: float = 0.0, absent_neighbour: tuple[float, float, float] | None = None) -> ObsOut:
     """Observation ``[dir, nbr1, nbr2, obs_1..obs_K, vel, form]`` (SPEC 3) and the nearest-tree indices.
 
-    pos, vel, targets (E, N, 3); trees (E, T, 2); leader (E, 3); offsets (N, 3). ``tree_shift``: see
-    :class:`ObsParams`.
+    pos, vel, targets (E, N, 3); trees (E, T, 2); leader (E, 3); offsets (N, 3). ``tree_shift`` and
+    ``absent_neighbour``: see :class:`ObsParams`.
     """
     out = _observe_t(env_last(pos), env_last(vel), env_last(targets), env_last(trees), env_last(leader),
                      env_last(offsets).unsqueeze(-1),
-                     ObsParams(obs_trees, select, sense_radius, normalize_dir, tree_shift))
+                     ObsParams(obs_trees, select, sense_radius, normalize_dir, tree_shift, absent_neighbour))
     return ObsOut(env_first(out.obs), env_first(out.tree_idx))
 
 
-def _nearest_neighbours_t(pos: torch.Tensor) -> torch.Tensor:
-    """Relative positions (other minus self) of the two nearest other UAVs, nearest first; zeros when
-    there are fewer. pos (3, N, E) -> (6, N, E)."""
+def _nearest_neighbours_t(pos: torch.Tensor, form: torch.Tensor | None = None,
+                          absent: tuple[float, float, float] | None = None) -> torch.Tensor:
+    """Relative positions (other minus self) of the two nearest other UAVs, nearest first; when there are fewer,
+    zeros, or with ``absent`` neighbours at ``form`` + ``absent`` and ``form`` - ``absent`` (form: slot minus
+    position, (3, N, E)). pos (3, N, E) -> (6, N, E)."""
     num_uavs, num_envs = pos.shape[1], pos.shape[2]
-    if num_uavs == 1:
-        return torch.zeros(6, 1, num_envs, device=pos.device)
-    # rel[c, i, j] = p_j - p_i
-    rel = pos.unsqueeze(1) - pos.unsqueeze(2)
-    eye = torch.eye(num_uavs, device=pos.device).view(num_uavs, num_uavs, 1)
-    d2 = rel.square().sum(0) + eye * BIG
     k = min(2, num_uavs - 1)
-    idx = nearest_k(d2, k, dim=1)
-    picked = torch.gather(rel, 2, idx.unsqueeze(0).expand(3, -1, -1, -1))
-    picked = picked.permute(2, 0, 1, 3).reshape(3 * k, num_uavs, num_envs)
+    slots = []
+    if k > 0:
+        # rel[c, i, j] = p_j - p_i
+        rel = pos.unsqueeze(1) - pos.unsqueeze(2)
+        eye = torch.eye(num_uavs, device=pos.device).view(num_uavs, num_uavs, 1)
+        d2 = rel.square().sum(0) + eye * BIG
+        idx = nearest_k(d2, k, dim=1)
+        picked = torch.gather(rel, 2, idx.unsqueeze(0).expand(3, -1, -1, -1))
+        slots.append(picked.permute(2, 0, 1, 3).reshape(3 * k, num_uavs, num_envs))
     if k < 2:
-        picked = torch.cat((picked, torch.zeros_like(picked)), dim=0)
-    return picked
+        if absent is None or form is None:
+            slots.append(torch.zeros(3 * (2 - k), num_uavs, num_envs, device=pos.device))
+        else:
+            shift = torch.tensor(absent, dtype=pos.dtype, device=pos.device).view(3, 1, 1)
+            slots.extend((form + shift, form - shift)[k:])
+    return slots[0] if len(slots) == 1 else torch.cat(slots, dim=0)
 
 
 # ---------------------------------------------------------------------------------------------- whole step

@@ -136,6 +136,11 @@ def observation(pos: np.ndarray, vel: np.ndarray, targets: np.ndarray, trees: np
         neighbours = np.zeros(6)
         for slot, (_, k) in enumerate(others[:2]):
             neighbours[3 * slot: 3 * slot + 3] = pos[k] - pos[i]
+        if env.absent_neighbour is not None:  # missing ones hold their slots either side of this UAV's
+            slot_of_self = leader + offsets[i]
+            for slot in range(len(others[:2]), 2):
+                sign = 1.0 if slot == 0 else -1.0
+                neighbours[3 * slot: 3 * slot + 3] = slot_of_self + sign * np.asarray(env.absent_neighbour) - pos[i]
         near = sorted((math.hypot(t[0] - pos[i][0], t[1] - pos[i][1]), idx) for idx, t in enumerate(trees))
         tree_obs = np.zeros(3 * env.obs_trees)
         slot = 0

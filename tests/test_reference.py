@@ -224,3 +224,36 @@ def test_the_observed_tree_radius_by_hand():
 def test_an_observed_tree_radius_must_be_positive():
     with pytest.raises(ConfigError, match="env.observed_tree_radius"):
         validate_env(EnvConfig(observed_tree_radius=0.0))
+
+
+@pytest.mark.parametrize("num_uavs", [1, 2])
+def test_absent_neighbours_hold_their_slots_either_side_as_in_the_reference(num_uavs):
+    """With ``env.absent_neighbour`` a UAV short of two neighbours sees the missing ones at its slot plus and
+    minus the offset (relative to itself), as the reference computes; without it, zeros (SPEC 3)."""
+    rng = np.random.default_rng(5)
+    env = EnvConfig(num_uavs=num_uavs, num_trees=12, absent_neighbour=(0.1, 0.6, -0.2))
+    sim = ForestSim(env, RewardConfig(), num_envs=16, auto_reset=False)
+    plain = ForestSim(EnvConfig(num_uavs=num_uavs, num_trees=12), RewardConfig(), num_envs=16, auto_reset=False)
+    pos, actions, trees, targets, leader, leader_target, vel = random_states(rng, 16, num_uavs, 12)
+    for s in (sim, plain):
+        place(s, pos, trees, targets, leader, leader_target, vel)
+    missing = slice(3 * num_uavs, 9)
+    assert plain.obs[..., missing].abs().sum() == 0
+    for e in range(16):
+        ref = reference.observation(pos[e], vel[e], targets[e], trees[e], leader[e], sim.offsets.numpy(), env)
+        assert_obs_close(sim.obs[e].numpy(), ref, env.obs_trees)
+        slot = leader[e] + sim.offsets.numpy()[0] - pos[e][0]
+        np.testing.assert_allclose(sim.obs[e, 0, 6:9].numpy(), slot - [0.1, 0.6, -0.2], atol=1e-5)
+    sim.step(torch.as_tensor(actions, dtype=torch.float32))
+    st = sim.state
+    for e in range(16):
+        ref = reference.observation(st.pos[e].numpy(), st.vel[e].numpy(), targets[e], trees[e], st.leader[e].numpy(),
+                                    sim.offsets.numpy(), env)
+        assert_obs_close(sim.obs[e].numpy(), ref, env.obs_trees)
+
+
+def test_an_absent_neighbour_is_three_numbers():
+    with pytest.raises(ConfigError, match="env.absent_neighbour"):
+        validate_env(EnvConfig(absent_neighbour=(0.0, 0.6)))
+    with pytest.raises(ConfigError, match="env.absent_neighbour"):
+        validate_env(EnvConfig(absent_neighbour=(0.0, float("nan"), 0.0)))
