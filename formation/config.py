@@ -90,6 +90,10 @@ class EnvConfig:
     """Where a UAV with fewer than two other UAVs sees the missing ones, m (ours): the first missing neighbour slot
     holds a neighbour at this offset from the UAV's own formation slot, the second at minus it (neighbours holding
     their slots either side of it); null: zeros (SPEC 3)."""
+    observed_spacing: float | None = None
+    """The formation spacing the observation shows, m (ours): the other UAVs' relative positions are scaled by this
+    over ``spacing``, so neighbours at their slots read as they would in a formation of this spacing; null: as they
+    are (SPEC 3). For flying a policy in a formation of another spacing than it learned in."""
     observed_tree_radius: float | None = None
     """The tree radius the observation shows, m (ours): each seen tree's vector is lengthened by this less
     ``tree_radius``, so the gap to its surface reads as it would round a tree of this radius; null: the vector to
@@ -472,6 +476,11 @@ def absent_neighbour(env: EnvConfig) -> tuple[float, float, float] | None:
     return None if env.absent_neighbour is None else tuple(float(x) for x in env.absent_neighbour)
 
 
+def observed_neighbour_scale(env: EnvConfig) -> float:
+    """The factor on the other UAVs' relative positions in the observation (``env.observed_spacing``)."""
+    return 1.0 if env.observed_spacing is None else env.observed_spacing / env.spacing
+
+
 def observed_tree_shift(env: EnvConfig) -> float:
     """m added to the length of every seen tree's vector in the observation (``env.observed_tree_radius``)."""
     return 0.0 if env.observed_tree_radius is None else env.observed_tree_radius - env.tree_radius
@@ -501,6 +510,8 @@ def validate_env(env: EnvConfig, prefix: str = "env") -> None:
     if env.absent_neighbour is not None and (len(env.absent_neighbour) != 3
                                              or not all(math.isfinite(x) for x in env.absent_neighbour)):
         raise ConfigError(f"{prefix}.absent_neighbour", f"must be null or [x, y, z] in m, got {env.absent_neighbour}")
+    if env.observed_spacing is not None:
+        _positive(f"{prefix}.observed_spacing", env.observed_spacing)
     if env.observed_tree_radius is not None:
         _positive(f"{prefix}.observed_tree_radius", env.observed_tree_radius)
     _choice(f"{prefix}.pattern", env.pattern, PATTERNS)

@@ -87,6 +87,8 @@ class ObsParams(NamedTuple):
     """m added to the length of every seen tree's vector (``observed_tree_radius - tree_radius``; 0: SPEC 3's)."""
     absent_neighbour: tuple[float, float, float] | None = None
     """The offset from a UAV's slot of its first missing neighbour (the second at minus it); None: zeros."""
+    neighbour_scale: float = 1.0
+    """Factor on the other UAVs' relative positions (``observed_spacing / spacing``; 1: SPEC 3's)."""
 
 
 # ---------------------------------------------------------------------------------------------- layout
@@ -391,7 +393,7 @@ def _observe_t(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, tree
     if op.normalize_dir:
         direction = direction / direction.norm(dim=0, keepdim=True).clamp(min=1e-6)
     form = leader.unsqueeze(1) + offsets - pos
-    neighbours = _nearest_neighbours_t(pos, form, op.absent_neighbour)
+    neighbours = _nearest_neighbours_t(pos, form, op.absent_neighbour, op.neighbour_scale)
     hx = trees[0].unsqueeze(1) - pos[0]
     hy = trees[1].unsqueeze(1) - pos[1]
     d2 = hx * hx + hy * hy
@@ -423,23 +425,25 @@ def _shift_trees(dx: torch.Tensor, dy: torch.Tensor, shift: float) -> tuple[torc
 
 def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: torch.Tensor, leader: torch.Tensor,
             offsets: torch.Tensor, obs_trees: int, select: int, sense_radius: float, normalize_dir: bool,
-            tree_shift: float = 0.0, absent_neighbour: tuple[float, float, float] | None = None) -> ObsOut:
+            tree_shift: float = 0.0, absent_neighbour: tuple[float, float, float] | None = None,
+            neighbour_scale: float = 1.0) -> ObsOut:
     """Observation ``[dir, nbr1, nbr2, obs_1..obs_K, vel, form]`` (SPEC 3) and the nearest-tree indices.
 
     pos, vel, targets (E, N, 3); trees (E, T, 2); leader (E, 3); offsets (N, 3). ``tree_shift`` and
-    ``absent_neighbour``: see :class:`ObsParams`.
+    ``absent_neighbour`` and ``neighbour_scale``: see :class:`ObsParams`.
     """
     out = _observe_t(env_last(pos), env_last(vel), env_last(targets), env_last(trees), env_last(leader),
                      env_last(offsets).unsqueeze(-1),
-                     ObsParams(obs_trees, select, sense_radius, normalize_dir, tree_shift, absent_neighbour))
+                     ObsParams(obs_trees, select, sense_radius, normalize_dir, tree_shift, absent_neighbour,
+                               neighbour_scale))
     return ObsOut(env_first(out.obs), env_first(out.tree_idx))
 
 
 def _nearest_neighbours_t(pos: torch.Tensor, form: torch.Tensor | None = None,
-                          absent: tuple[float, float, float] | None = None) -> torch.Tensor:
-    """Relative positions (other minus self) of the two nearest other UAVs, nearest first; when there are fewer,
-    zeros, or with ``absent`` neighbours at ``form`` + ``absent`` and ``form`` - ``absent`` (form: slot minus
-    position, (3, N, E)). pos (3, N, E) -> (6, N, E)."""
+                          absent: tuple[float, float, float] | None = None, scale: float = 1.0) -> torch.Tensor:
+    """Relative positions (other minus self) of the two nearest other UAVs, nearest first, times ``scale``; when
+    there are fewer, zeros, or with ``absent`` neighbours at ``form`` + ``absent`` and ``form`` - ``absent`` (form:
+    slot minus position, (3, N, E)). pos (3, N, E) -> (6, N, E)."""
     num_uavs, num_envs = pos.shape[1], pos.shape[2]
     k = min(2, num_uavs - 1)
     slots = []
@@ -450,7 +454,8 @@ def _nearest_neighbours_t(pos: torch.Tensor, form: torch.Tensor | None = None,
         d2 = rel.square().sum(0) + eye * BIG
         idx = nearest_k(d2, k, dim=1)
         picked = torch.gather(rel, 2, idx.unsqueeze(0).expand(3, -1, -1, -1))
-        slots.append(picked.permute(2, 0, 1, 3).reshape(3 * k, num_uavs, num_envs))
+        picked = picked.permute(2, 0, 1, 3).reshape(3 * k, num_uavs, num_envs)
+        slots.append(picked if scale == 1.0 else picked * scale)
     if k < 2:
         if absent is None or form is None:
             slots.append(torch.zeros(3 * (2 - k), num_uavs, num_envs, device=pos.device))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from formation import kernels
-from formation.config import absent_neighbour, observed_tree_shift
+from formation.config import absent_neighbour, observed_neighbour_scale, observed_tree_shift
 from formation.kernels import BIG, ObsOut, StepOut, StepParams
 from formation.rewards import formation_keeping, obstacle_penalty, path_cost, velocity_sync
 from formation.sim import ForestSim, StepResult
@@ -50,7 +50,8 @@ def physics_step(pos: torch.Tensor, actions: torch.Tensor, targets: torch.Tensor
 
 def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: torch.Tensor, leader: torch.Tensor,
             offsets: torch.Tensor, obs_trees: int, select: int, sense_radius: float, normalize_dir: bool,
-            tree_shift: float = 0.0, absent_neighbour: tuple[float, float, float] | None = None) -> ObsOut:
+            tree_shift: float = 0.0, absent_neighbour: tuple[float, float, float] | None = None,
+            neighbour_scale: float = 1.0) -> ObsOut:
     """:func:`kernels.observe` with sqrt distances and full sorts."""
     num_envs, num_uavs, _ = pos.shape
     direction = targets - pos
@@ -60,6 +61,7 @@ def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: 
     dist = rel.norm(dim=-1) + torch.eye(num_uavs, device=pos.device) * BIG
     order = dist.sort(dim=-1, stable=True).indices[..., : min(2, num_uavs - 1)]
     neighbours = torch.gather(rel, 2, order.unsqueeze(-1).expand(-1, -1, -1, 3)).reshape(num_envs, num_uavs, -1)
+    neighbours = neighbours * neighbour_scale
     form = leader.unsqueeze(1) + offsets - pos
     if absent_neighbour is None:
         missing = torch.zeros(num_envs, num_uavs, 6 - neighbours.shape[-1])
@@ -104,6 +106,7 @@ class NaiveForestSim(ForestSim):
                 self._next_episode += len(env_ids)
         cfg = self.env_cfg
         obs = observe(st.pos, st.vel, st.targets, st.trees, st.leader, self.offsets, cfg.obs_trees, self.select,
-                      cfg.sense_radius, cfg.normalize_dir, observed_tree_shift(cfg), absent_neighbour(cfg))
+                      cfg.sense_radius, cfg.normalize_dir, observed_tree_shift(cfg), absent_neighbour(cfg),
+                      observed_neighbour_scale(cfg))
         self.obs, st.tree_idx = obs.obs, obs.tree_idx
         return result

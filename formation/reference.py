@@ -136,6 +136,8 @@ def observation(pos: np.ndarray, vel: np.ndarray, targets: np.ndarray, trees: np
         neighbours = np.zeros(6)
         for slot, (_, k) in enumerate(others[:2]):
             neighbours[3 * slot: 3 * slot + 3] = pos[k] - pos[i]
+            if env.observed_spacing is not None:  # as in a formation of that spacing
+                neighbours[3 * slot: 3 * slot + 3] *= env.observed_spacing / env.spacing
         if env.absent_neighbour is not None:  # missing ones hold their slots either side of this UAV's
             slot_of_self = leader + offsets[i]
             for slot in range(len(others[:2]), 2):

@@ -14,7 +14,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from formation import kernels, rng
-from formation.config import EnvConfig, RewardConfig, absent_neighbour, observed_tree_shift
+from formation.config import EnvConfig, RewardConfig, absent_neighbour, observed_neighbour_scale, observed_tree_shift
 from formation.forest import sample_layout
 from formation.kernels import ObsOut, StepParams
 from formation.patterns import formation_offsets
@@ -166,7 +166,8 @@ class ForestSim:
         self.select = min(self.num_tree_slots, max(env.obs_trees, 6))
         self.obs_dim = 3 + 6 + 3 * env.obs_trees + 6
         self._obs_params = kernels.ObsParams(env.obs_trees, self.select, env.sense_radius, env.normalize_dir,
-                                             observed_tree_shift(env), absent_neighbour(env))
+                                             observed_tree_shift(env), absent_neighbour(env),
+                                             observed_neighbour_scale(env))
         # one graph for dynamics + rewards, episode bookkeeping, resets and observation (reset() observes eager)
         self.compile = compile
         """The step's compile mode; the APFs the chain and the evaluation build for this simulator follow it."""

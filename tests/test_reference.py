@@ -252,6 +252,28 @@ def test_absent_neighbours_hold_their_slots_either_side_as_in_the_reference(num_
         assert_obs_close(sim.obs[e].numpy(), ref, env.obs_trees)
 
 
+def test_the_observed_spacing_scales_the_neighbours_as_the_reference_does():
+    """``env.observed_spacing`` scales the other UAVs' relative positions by itself over ``env.spacing`` (here 0.6
+    over 0.4), before and after a step, as the reference does; the rest of the observation is SPEC 3's."""
+    rng = np.random.default_rng(9)
+    env = EnvConfig(num_uavs=5, num_trees=12, spacing=0.4, observed_spacing=0.6)
+    sim = ForestSim(env, RewardConfig(), num_envs=16, auto_reset=False)
+    plain = ForestSim(EnvConfig(num_uavs=5, num_trees=12, spacing=0.4), RewardConfig(), num_envs=16, auto_reset=False)
+    pos, actions, trees, targets, leader, leader_target, vel = random_states(rng, 16, 5, 12)
+    for s in (sim, plain):
+        place(s, pos, trees, targets, leader, leader_target, vel)
+    torch.testing.assert_close(sim.obs[..., 3:9], plain.obs[..., 3:9] * 1.5)
+    torch.testing.assert_close(sim.obs[..., 9:], plain.obs[..., 9:])
+    sim.step(torch.as_tensor(actions, dtype=torch.float32))
+    st = sim.state
+    for e in range(16):
+        ref = reference.observation(st.pos[e].numpy(), st.vel[e].numpy(), targets[e], trees[e], st.leader[e].numpy(),
+                                    sim.offsets.numpy(), env)
+        assert_obs_close(sim.obs[e].numpy(), ref, env.obs_trees)
+    with pytest.raises(ConfigError, match="env.observed_spacing"):
+        validate_env(EnvConfig(observed_spacing=-0.6))
+
+
 def test_an_absent_neighbour_is_three_numbers():
     with pytest.raises(ConfigError, match="env.absent_neighbour"):
         validate_env(EnvConfig(absent_neighbour=(0.0, 0.6)))

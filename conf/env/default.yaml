@@ -58,6 +58,9 @@ normalize_dir: false
 # where a UAV with fewer than two other UAVs sees the missing ones, [x, y, z] m or null (ours; null: zeros, SPEC 3):
 # the first missing neighbour at this offset from the UAV's own slot, the second at minus it
 absent_neighbour: null
+# the formation spacing the observation shows, m or null (ours; null: as they are, SPEC 3): the other UAVs'
+# relative positions are scaled by this over spacing
+observed_spacing: null
 # the tree radius the observation shows, m or null (ours; null: the vector to the tree's axis, SPEC 3): each seen
 # tree's vector is lengthened by this less tree_radius, as if the gap to its surface were round a tree of this size
 observed_tree_radius: null
