@@ -471,21 +471,6 @@ def _choice(key: str, value: str, choices: tuple[str, ...]) -> None:
         raise ConfigError(key, f"unknown value {value!r}; choose one of {', '.join(choices)}")
 
 
-def absent_neighbour(env: EnvConfig) -> tuple[float, float, float] | None:
-    """``env.absent_neighbour`` as a tuple of floats (a hashable constant of the observation), or None."""
-    return None if env.absent_neighbour is None else tuple(float(x) for x in env.absent_neighbour)
-
-
-def observed_neighbour_scale(env: EnvConfig) -> float:
-    """The factor on the other UAVs' relative positions in the observation (``env.observed_spacing``)."""
-    return 1.0 if env.observed_spacing is None else env.observed_spacing / env.spacing
-
-
-def observed_tree_shift(env: EnvConfig) -> float:
-    """m added to the length of every seen tree's vector in the observation (``env.observed_tree_radius``)."""
-    return 0.0 if env.observed_tree_radius is None else env.observed_tree_radius - env.tree_radius
-
-
 def validate_env(env: EnvConfig, prefix: str = "env") -> None:
     """Raise :class:`ConfigError` on the first impossible value of ``env``."""
     if env.num_uavs < 1:

@@ -65,12 +65,14 @@ class ForestEnv(gym.Env):
     | index | content |
     |---|---|
     | 0-2 | target minus position, m |
-    | 3-8 | relative positions of the two nearest other UAVs, nearest first, m |
-    | 9-26 | vectors to the axes of up to 6 trees within 1.5 m, nearest first (zeros when absent), m (1) |
+    | 3-8 | relative positions of the two nearest other UAVs, nearest first (zeros when absent), m (1) |
+    | 9-26 | vectors to the axes of up to 6 trees within 1.5 m, nearest first (zeros when absent), m (2) |
     | 27-29 | current velocity (last executed action), m/s |
     | 30-32 | formation slot p_des minus position, m |
 
-    (1) each lengthened by ``env.observed_tree_radius - env.tree_radius`` where that is set (ours).
+    (1) scaled by ``env.observed_spacing / env.spacing`` where that is set, and absent ones at the UAV's slot plus
+    and minus ``env.absent_neighbour`` where that is set (ours).
+    (2) each lengthened by ``env.observed_tree_radius - env.tree_radius`` where that is set (ours).
 
     ## Rewards
     ``R_obs + R_pc + R_fc + R_vs`` of the learning UAV (SPEC 5), plus the shaping options of

@@ -429,7 +429,7 @@ def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: 
             neighbour_scale: float = 1.0) -> ObsOut:
     """Observation ``[dir, nbr1, nbr2, obs_1..obs_K, vel, form]`` (SPEC 3) and the nearest-tree indices.
 
-    pos, vel, targets (E, N, 3); trees (E, T, 2); leader (E, 3); offsets (N, 3). ``tree_shift`` and
+    pos, vel, targets (E, N, 3); trees (E, T, 2); leader (E, 3); offsets (N, 3). ``tree_shift``,
     ``absent_neighbour`` and ``neighbour_scale``: see :class:`ObsParams`.
     """
     out = _observe_t(env_last(pos), env_last(vel), env_last(targets), env_last(trees), env_last(leader),
@@ -439,8 +439,8 @@ def observe(pos: torch.Tensor, vel: torch.Tensor, targets: torch.Tensor, trees: 
     return ObsOut(env_first(out.obs), env_first(out.tree_idx))
 
 
-def _nearest_neighbours_t(pos: torch.Tensor, form: torch.Tensor | None = None,
-                          absent: tuple[float, float, float] | None = None, scale: float = 1.0) -> torch.Tensor:
+def _nearest_neighbours_t(pos: torch.Tensor, form: torch.Tensor, absent: tuple[float, float, float] | None,
+                          scale: float) -> torch.Tensor:
     """Relative positions (other minus self) of the two nearest other UAVs, nearest first, times ``scale``; when
     there are fewer, zeros, or with ``absent`` neighbours at ``form`` + ``absent`` and ``form`` - ``absent`` (form:
     slot minus position, (3, N, E)). pos (3, N, E) -> (6, N, E)."""
@@ -457,7 +457,7 @@ def _nearest_neighbours_t(pos: torch.Tensor, form: torch.Tensor | None = None,
         picked = picked.permute(2, 0, 1, 3).reshape(3 * k, num_uavs, num_envs)
         slots.append(picked if scale == 1.0 else picked * scale)
     if k < 2:
-        if absent is None or form is None:
+        if absent is None:
             slots.append(torch.zeros(3 * (2 - k), num_uavs, num_envs, device=pos.device))
         else:
             shift = torch.tensor(absent, dtype=pos.dtype, device=pos.device).view(3, 1, 1)

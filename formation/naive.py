@@ -10,7 +10,6 @@ from __future__ import annotations
 import torch
 
 from formation import kernels
-from formation.config import absent_neighbour, observed_neighbour_scale, observed_tree_shift
 from formation.kernels import BIG, ObsOut, StepOut, StepParams
 from formation.rewards import formation_keeping, obstacle_penalty, path_cost, velocity_sync
 from formation.sim import ForestSim, StepResult
@@ -104,9 +103,6 @@ class NaiveForestSim(ForestSim):
             if len(env_ids):
                 self._start(env_ids, self._next_episode + torch.arange(len(env_ids), device=self.device))
                 self._next_episode += len(env_ids)
-        cfg = self.env_cfg
-        obs = observe(st.pos, st.vel, st.targets, st.trees, st.leader, self.offsets, cfg.obs_trees, self.select,
-                      cfg.sense_radius, cfg.normalize_dir, observed_tree_shift(cfg), absent_neighbour(cfg),
-                      observed_neighbour_scale(cfg))
+        obs = observe(st.pos, st.vel, st.targets, st.trees, st.leader, self.offsets, *self._obs_params)
         self.obs, st.tree_idx = obs.obs, obs.tree_idx
         return result

@@ -14,7 +14,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from formation import kernels, rng
-from formation.config import EnvConfig, RewardConfig, absent_neighbour, observed_neighbour_scale, observed_tree_shift
+from formation.config import EnvConfig, RewardConfig
 from formation.forest import sample_layout
 from formation.kernels import ObsOut, StepParams
 from formation.patterns import formation_offsets
@@ -118,6 +118,15 @@ def compiled(fn, mode: str):
     return run
 
 
+def observation_params(env: EnvConfig, select: int) -> kernels.ObsParams:
+    """The observation's constants for ``env`` (``select``: nearest trees kept per UAV): SPEC 3's, with the options
+    that are ours (``observed_tree_radius``, ``absent_neighbour``, ``observed_spacing``; none set: SPEC 3's alone)."""
+    tree_shift = 0.0 if env.observed_tree_radius is None else env.observed_tree_radius - env.tree_radius
+    absent = None if env.absent_neighbour is None else tuple(float(x) for x in env.absent_neighbour)
+    scale = 1.0 if env.observed_spacing is None else env.observed_spacing / env.spacing
+    return kernels.ObsParams(env.obs_trees, select, env.sense_radius, env.normalize_dir, tree_shift, absent, scale)
+
+
 class ForestSim:
     """Batched simulator of ``num_envs`` forests with ``env.num_uavs`` UAVs each.
 
@@ -165,9 +174,7 @@ class ForestSim:
         self.num_tree_slots = max(env.num_trees, env.obs_trees, 1)
         self.select = min(self.num_tree_slots, max(env.obs_trees, 6))
         self.obs_dim = 3 + 6 + 3 * env.obs_trees + 6
-        self._obs_params = kernels.ObsParams(env.obs_trees, self.select, env.sense_radius, env.normalize_dir,
-                                             observed_tree_shift(env), absent_neighbour(env),
-                                             observed_neighbour_scale(env))
+        self._obs_params = observation_params(env, self.select)
         # one graph for dynamics + rewards, episode bookkeeping, resets and observation (reset() observes eager)
         self.compile = compile
         """The step's compile mode; the APFs the chain and the evaluation build for this simulator follow it."""
