@@ -1,6 +1,6 @@
 """Success against a task parameter: the same policies and the APF flown at several values of one config key.
 
-    python -m analysis.curve results/density/eval_seed3 --key env.num_trees [--out DIR]
+    python -m analysis.curve results/density/eval_seed3 --key env.num_trees [--out DIR] [--baseline VALUE]
 
 DIR holds one folder per value (``results/density.sh`` makes ``trees20/``, ``trees30/``, ...), each in
 ``results/confirm.sh``'s layout: a copy of a training job per arm and seed with ``eval/ppo`` and ``eval/apf``, whose
@@ -12,7 +12,9 @@ the APF with gains tuned at that value). Per series and value: the success rate 
 a Student t interval (Wilson's across episodes where there is one seed), the failures by cause, and the difference
 against the APF that flew the same episodes: per seed Newcombe's paired interval, over seeds Student t on the
 per-seed differences. Writes ``curve.md``, ``curve.html``, ``curve.json`` and PNG figures. Exit code 2 with one line
-when DIR holds no such evaluations, or an evaluation does not record the key."""
+when DIR holds no such evaluations, or an evaluation does not record the key. With ``--baseline VALUE``, also each
+series' paired difference against itself at that value of the key (a policy shielded against the same policy
+unshielded: ``--key eval.shield --baseline none``)."""
 
 from __future__ import annotations
 
@@ -103,6 +105,36 @@ def evaluations(study: Study, key: str) -> pd.DataFrame:
     return pd.DataFrame(rows).sort_values(["series", "value", "seed"], kind="stable", ignore_index=True)
 
 
+def against_baseline(evals: pd.DataFrame, episodes: pd.DataFrame, baseline: str) -> pd.DataFrame:
+    """``evals`` with each evaluation's difference against the same series at the key's value ``baseline`` (the
+    same training seed; the APF's series by value alone), paired on the same episodes (``base``, ``base_lo``,
+    ``base_hi``; Newcombe); NaN at the baseline itself. Exit code 2 (LoadError) when no value is ``baseline``."""
+    evals = evals.copy()
+    at_base = evals["value"].map(str) == baseline
+    if not at_base.any():
+        raise LoadError(f"--baseline {baseline}: no evaluation flew that value (values: "
+                        f"{', '.join(sorted(map(str, evals['value'].unique())))})")
+    for column in ("base", "base_lo", "base_hi"):
+        evals[column] = math.nan
+
+    def flown(row) -> pd.DataFrame:
+        return episodes[(episodes["job"] == row["job"]) & (episodes["controller"] == row["controller"])]
+
+    for i, row in evals[~at_base].iterrows():
+        same = at_base & (evals["series"] == row["series"])
+        if not row["series"].startswith(APF):
+            same &= evals["seed"] == row["seed"]
+        if not same.any():
+            continue
+        pairs = pair_episodes(flown(row), flown(evals[same].iloc[0]))
+        if pairs is None:  # other episodes: nothing to pair
+            continue
+        a, b = pairs["success_a"].astype(bool), pairs["success_b"].astype(bool)
+        evals.loc[i, ["base", "base_lo", "base_hi"]] = newcombe_paired(
+            int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()), int((~a & ~b).sum()))
+    return evals
+
+
 def curve(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
     """One row per (series, value): seeds, per-seed successes, the success (mean over seeds) with its interval and
     how it was made (``interval``: ``t over seeds`` or ``Wilson``), the mean tree and time-out rates, and the
@@ -111,13 +143,17 @@ def curve(evals: pd.DataFrame, confidence: float = 0.95) -> pd.DataFrame:
     for (series, value), ev in evals.groupby(["series", "value"], sort=False):
         row = {"series": series, "value": value, "seeds": len(ev), "per_seed": list(ev["success"]),
                "tree": float(ev["tree"].mean()), "timeout": float(ev["timeout"].mean())}
+        based = "base" in ev.columns
         if len(ev) > 1:
             row["success"], row["success_lo"], row["success_hi"] = t_interval(ev["success"], confidence)
             row["diff"], row["diff_lo"], row["diff_hi"] = t_interval(ev["diff"], confidence)
+            if based:
+                row["base"], row["base_lo"], row["base_hi"] = t_interval(ev["base"], confidence)
             row["interval"] = "t over seeds"
         else:
             one = ev.iloc[0]
-            for k in ("success", "success_lo", "success_hi", "diff", "diff_lo", "diff_hi"):
+            for k in ("success", "success_lo", "success_hi", "diff", "diff_lo", "diff_hi") + (
+                    ("base", "base_lo", "base_hi") if based else ()):
                 row[k] = float(one[k])
             if confidence != 0.95:  # metrics.json holds 95% intervals
                 row["success_lo"], row["success_hi"] = wilson(round(one["success"] * one["episodes"]),
@@ -222,9 +258,13 @@ def failures_figure(table: pd.DataFrame, key: str) -> Figure:
 # ---------------------------------------------------------------------------------------------- report
 
 
-def build(study: Study, key: str, out: Path) -> tuple[Document, pd.DataFrame, pd.DataFrame]:
-    """The document, the curve table and the per-evaluation table; figures into ``out/figures``."""
+def build(study: Study, key: str, out: Path, baseline: str | None = None
+          ) -> tuple[Document, pd.DataFrame, pd.DataFrame]:
+    """The document, the curve table and the per-evaluation table; figures into ``out/figures``. With
+    ``baseline`` (a value of the key), a table of each series' paired difference against itself at that value."""
     evals = evaluations(study, key)
+    if baseline is not None:
+        evals = against_baseline(evals, study.episodes, baseline)
     table = curve(evals)
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -248,6 +288,15 @@ def build(study: Study, key: str, out: Path) -> tuple[Document, pd.DataFrame, pd
     doc.table(header, rows)
     doc.p("Each cell: success [95%]; for a trained policy, its difference against the APF in points [95%]; in "
           "brackets at the end, the number of training seeds.")
+    if baseline is not None:
+        doc.h(f"Against {key}={baseline}")
+        based = table[table["value"].map(str) != baseline]
+        doc.table(["series", key, "seeds", "success", f"minus the same at {baseline} (paired)"],
+                  [[r["series"], str(r["value"]), str(r["seeds"]), fmt_ci(r["success"], r["success_lo"],
+                                                                          r["success_hi"], "%"),
+                    _signed(r["base"], r["base_lo"], r["base_hi"])] for r in based.to_dict("records")])
+        doc.p(f"Each series against itself at {key}={baseline} on the same episodes (the same training seed): per "
+              "seed Newcombe's paired interval, over seeds t on the per-seed differences, in points.")
     _save(success_figure(table, evals, key), fig_dir / "success.png")
     doc.img("success.png", f"Success against {key}: the mean over training seeds, and each seed with its 95% "
                            "Wilson interval")
@@ -275,10 +324,10 @@ def _signed(d, lo, hi) -> str:
     return f"{100 * d:+.1f}{bounds}"
 
 
-def write(study: Study, key: str, out: Path) -> Path:
+def write(study: Study, key: str, out: Path, baseline: str | None = None) -> Path:
     """Write curve.md, curve.html, curve.json and figures/ into ``out``; returns curve.md's path."""
     out.mkdir(parents=True, exist_ok=True)
-    doc, table, evals = build(study, key, out)
+    doc, table, evals = build(study, key, out, baseline)
     (out / "curve.md").write_text(doc.markdown() + "\n")
     (out / "curve.html").write_text(doc.html(out / "figures") + "\n")
     (out / "curve.json").write_text(json.dumps({"key": key, "curve": _records(table),
@@ -292,10 +341,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--key", default="env.num_trees",
                         help="the dotted config key that varies (default: %(default)s)")
     parser.add_argument("--out", type=Path, default=None, help="output dir (default: DIR/report)")
+    parser.add_argument("--baseline", default=None,
+                        help="a value of the key: also each series' paired difference against itself at that value")
     args = parser.parse_args(argv)
     try:
         study = load(args.dir, progress=True)
-        path = write(study, args.key, args.out or args.dir / "report")
+        path = write(study, args.key, args.out or args.dir / "report", args.baseline)
     except LoadError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -57,6 +57,7 @@ from formation.policies import (
     stacking_problem,
 )
 from formation.rollouts import TrainingRecorder, World, run_metadata
+from formation.shield import Shield
 from formation.sim import ForestSim
 
 STATE_FILE = "state.json"
@@ -499,6 +500,7 @@ class ChainTrainer:
         else:
             screen = copy.deepcopy(self.cfg)
             screen.eval.split, screen.eval.seed, screen.eval.episodes = "train", seed, chain.hard_screen
+            screen.eval.shield = "none"  # the episodes hard for the APF the teammates fly
             screen.eval.progress = self.progress
             started = time.time()
             rows = run_episodes(screen, make_frozen_pilots(screen, {}))  # no policies: every UAV flies the APF
@@ -900,6 +902,17 @@ def escape_monitor(cfg: Config, observe: bool, num_envs: int, device: torch.devi
     return base or APF(cfg.apf, cfg.env, num_envs, cfg.env.num_uavs, device, compile=compile)
 
 
+def make_shield(cfg: Config, apf: APF) -> Shield | None:
+    """The safety filter of ``eval.shield`` (None for ``none``), handing the UAVs it blocks to ``apf`` for
+    ``eval.shield_fallback`` steps with ``filter_apf``."""
+    ev = cfg.eval
+    if ev.shield == "none":
+        return None
+    steps = ev.shield_fallback if ev.shield == "filter_apf" else 0
+    return Shield(cfg.env, ev.shield_margin, ev.shield_gamma, ev.shield_sweeps, fallback=apf, fallback_steps=steps,
+                  cut=ev.shield_cut)
+
+
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict], ensemble: list[dict[int, dict]] | None = None
                        ) -> Callable[[ForestSim], Pilots]:
     """Evaluation pilots: every UAV with a policy flies it, the rest fly the APF. Residual policies (their
@@ -935,7 +948,8 @@ def make_frozen_pilots(cfg: Config, policies: dict[int, dict], ensemble: list[di
         base = apf if residual else None
         pilots = Pilots(sim.num_uavs, apf, base=base, observe_base=observe, base_from_step=from_step,
                         monitor=escape_monitor(cfg, escape, sim.num_envs, sim.device, sim.compile, base),
-                        route=Route(cfg.env, sim.num_envs, sim.num_uavs, sim.device, grid) if grid else None)
+                        route=Route(cfg.env, sim.num_envs, sim.num_uavs, sim.device, grid) if grid else None,
+                        shield=make_shield(cfg, apf))
         if policies and len(members) > 1:
             pilots.assign(sorted(policies), EnsemblePolicies(members, sim.device, observe=pilots.observations))
         elif policies:

@@ -227,6 +227,23 @@ class EvalConfig:
     mcap_compression: str = "fast"
     """zstd of the MCAP chunks: ``fast`` (level 1) or ``small`` (about 15% smaller MCAP, several times the
     compression time; :data:`formation.rollouts.ZSTD_SETTINGS`)."""
+    shield: str = "none"
+    """The safety filter of :mod:`formation.shield` on every UAV's requested velocity before it flies (ours):
+    ``none`` (the controllers' actions as they are, the paper's evaluation), ``filter`` (the filter alone) or
+    ``filter_apf`` (the filter, a UAV it blocks flying the APF for ``shield_fallback`` steps)."""
+    shield_margin: float = 0.003
+    """Gap, m, surface to surface, the filter keeps from trees, the ground and other UAVs (ours; tuned on the training
+    split, README "A safety filter")."""
+    shield_gamma: float = 1.0
+    """Share of the gap beyond the margin a UAV may close in one step, in (0, 1] (ours; 1: all of it, the plain
+    one-step filter)."""
+    shield_sweeps: int = 10
+    """Sweeps of Dykstra's projections over the filter's bounds per step (ours)."""
+    shield_fallback: int = 150
+    """Steps a UAV the filter blocks flies the APF instead of its own controller with ``shield=filter_apf`` (ours;
+    tuned on the training split)."""
+    shield_cut: float = 0.5
+    """A UAV is blocked when the filter cuts its request by more than this share of its length, in (0, 1] (ours)."""
 
 
 @dataclass
@@ -577,6 +594,10 @@ def validate_apf(apf: APFConfig, env: EnvConfig, prefix: str = "apf") -> None:
     _choice(f"{prefix}.geodesic_map", apf.geodesic_map, GEODESIC_MAPS)
 
 
+SHIELDS = ("none", "filter", "filter_apf")
+"""The choices of ``eval.shield``."""
+
+
 def validate_eval(ev: EvalConfig, prefix: str = "eval") -> None:
     if ev.episodes < 1:
         raise ConfigError(f"{prefix}.episodes", f"must be at least 1, got {ev.episodes}")
@@ -586,6 +607,17 @@ def validate_eval(ev: EvalConfig, prefix: str = "eval") -> None:
         raise ConfigError(f"{prefix}.seed", f"must be in [0, 2**32), got {ev.seed}")
     _choice(f"{prefix}.split", ev.split, SPLITS)
     _choice(f"{prefix}.mcap_compression", ev.mcap_compression, MCAP_COMPRESSIONS)
+    if not 0.0 <= ev.shield_margin < math.inf:
+        raise ConfigError(f"{prefix}.shield_margin", f"must be zero or positive, got {ev.shield_margin}")
+    if not 0.0 < ev.shield_gamma <= 1.0:
+        raise ConfigError(f"{prefix}.shield_gamma", f"must be in (0, 1], got {ev.shield_gamma}")
+    if ev.shield_sweeps < 1:
+        raise ConfigError(f"{prefix}.shield_sweeps", f"must be at least 1, got {ev.shield_sweeps}")
+    _choice(f"{prefix}.shield", ev.shield, SHIELDS)
+    if ev.shield_fallback < 1:
+        raise ConfigError(f"{prefix}.shield_fallback", f"must be at least 1, got {ev.shield_fallback}")
+    if not 0.0 < ev.shield_cut <= 1.0:
+        raise ConfigError(f"{prefix}.shield_cut", f"must be in (0, 1], got {ev.shield_cut}")
 
 
 def validate_sim(sim: SimConfig, prefix: str = "sim") -> None:

@@ -62,10 +62,15 @@ class Pilots:
 
     With a ``route`` (:class:`formation.geodesic.Route`, ``ppo.observe_route``) they see each UAV's way along the
     geodesic around the trees last (3 more dims).
+
+    With a ``shield`` (:class:`formation.shield.Shield`, ``eval.shield``) every UAV's final request, whoever made
+    it, is filtered by it before the simulator flies it; a shield with a fallback controller (the APF) has it asked
+    once per step for every UAV, so it can fly the UAVs the shield hands to it.
     """
 
     def __init__(self, num_uavs: int, default: Controller | None, base: Controller | None = None,
-                 observe_base: bool = False, base_from_step: int = 0, monitor=None, route=None):
+                 observe_base: bool = False, base_from_step: int = 0, monitor=None, route=None,
+                 shield=None):
         if observe_base and base is None:
             raise ValueError("observe_base needs a base controller")
         if base_from_step and base is None:
@@ -79,6 +84,7 @@ class Pilots:
         self.observe_base = observe_base
         self.monitor = monitor
         self.route = route
+        self.shield = shield
         self._keep = observe_base or monitor is not None or route is not None
         """The observation is built once per simulator state (the base and the monitor act once per state)."""
         self._kept: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor] | None = None
@@ -106,28 +112,41 @@ class Pilots:
     def names(self) -> list[str]:
         """What flies each UAV (``external`` for the learner)."""
         names = ["external" if c is None else c.name for c in self.assignment]
-        if self.base is None:
-            return names
-        return [n if c is self.base else f"{n}+{self.base.name}" for n, c in zip(names, self.assignment, strict=True)]
+        if self.base is not None:
+            names = [n if c is self.base else f"{n}+{self.base.name}"
+                     for n, c in zip(names, self.assignment, strict=True)]
+        return names if self.shield is None else [f"{n}+{self.shield.name}" for n in names]
 
     def actions(self, sim: ForestSim, external: torch.Tensor | None = None) -> torch.Tensor:
         """Every UAV's requested velocity, (E, N, 3); ``external`` (E, len(self.external), 3) fills the rest."""
         actions = torch.zeros(sim.num_envs, sim.num_uavs, 3, device=sim.device)
+        acted: dict[int, torch.Tensor] = {}
         for controller in self.controllers():
             if controller is self.base:
                 continue  # its UAVs fly the base alone, added below
             mask = torch.tensor([c is controller for c in self.assignment], device=sim.device).view(1, -1, 1)
-            actions = torch.where(mask, controller.act(sim), actions)
+            acted[id(controller)] = controller.act(sim)
+            actions = torch.where(mask, acted[id(controller)], actions)
         ext = self.external
         if ext:
             if external is None:
                 raise ValueError(f"UAVs {ext} are flown externally but no actions were given")
             actions[:, ext] = external.to(actions.dtype)
-        if self.base is None:
+        if self.base is not None:
+            if self.base_from_step:
+                actions = torch.where((sim.state.step >= self.base_from_step).view(-1, 1, 1), actions, 0.0)
+            actions = actions + self.base_actions(sim)
+        if self.shield is None:
             return actions
-        if self.base_from_step:
-            actions = torch.where((sim.state.step >= self.base_from_step).view(-1, 1, 1), actions, 0.0)
-        return actions + self.base_actions(sim)
+        fallback = self.shield.fallback
+        if fallback is None:
+            spare = None
+        elif fallback is self.base:
+            spare = self.base_actions(sim)
+        else:  # what it flies where it is assigned, else asked once per step (a stateful APF advances once)
+            spare = acted[id(fallback)] if id(fallback) in acted else fallback.act(sim)
+        st = sim.state
+        return self.shield(st.pos.contiguous(), st.trees.contiguous(), st.tree_idx.contiguous(), actions, spare)
 
     def base_actions(self, sim: ForestSim) -> torch.Tensor:
         """The base controller's actions (E, N, 3); kept for the current state where the observation holds it or
@@ -156,7 +175,10 @@ class Pilots:
         self._kept = None  # the base's memory of these envs is about to change
         if len(env_ids):
             controllers = self.controllers()
-            for extra in (self.base, self.monitor):
+            fallback = None if self.shield is None else self.shield.fallback
+            if self.shield is not None:
+                self.shield.reset(env_ids)
+            for extra in (self.base, self.monitor, fallback):
                 if extra is not None and all(extra is not c for c in controllers):
                     controllers.append(extra)
             for controller in controllers:

@@ -671,3 +671,35 @@ def test_ensemble_flies_an_arms_seeds_as_one_policy_and_pairs_it_with_each_seed_
         bad = subprocess.run(["bash", script], cwd=ROOT, env={**env, **more}, capture_output=True, text=True,
                              timeout=60)
         assert bad.returncode == 2 and bad.stderr.strip() == line, bad.stderr
+
+
+def test_curve_against_a_baseline_value_pairs_each_series_with_itself():
+    """--baseline: each evaluation against the same series and training seed at the baseline value, on the same
+    episodes (Newcombe, by the counts), the mean over seeds with t; an absent baseline is a LoadError."""
+    succ = {("none", 0): [1, 1, 0, 0, 1], ("filter", 0): [1, 1, 1, 0, 1], ("none", 1): [1, 0, 0, 1, 1],
+            ("filter", 1): [1, 1, 1, 1, 1], ("none", "apf"): [1, 0, 1, 0, 1], ("filter", "apf"): [1, 0, 1, 0, 0]}
+    evals, episodes = [], []
+    for (value, seed), flags in succ.items():
+        apf = seed == "apf"
+        job = f"shield_{value}/{'x' if apf else 'arm'}/seed{0 if apf else seed}"
+        controller = "apf" if apf else "ppo"
+        evals.append({"job": job, "seed": 0 if apf else seed, "controller": controller,
+                      "series": "APF" if apf else "arm", "value": value, "eval_seed": 3, "episodes": 5,
+                      "success": np.mean(flags), "success_lo": 0.0, "success_hi": 1.0, "tree": 0.0, "timeout": 0.0,
+                      "diff": 0.0, "diff_lo": 0.0, "diff_hi": 0.0})
+        episodes += [{"job": job, "controller": controller, "split": "eval", "eval_seed": 3, "episode": k,
+                      "success": bool(f)} for k, f in enumerate(flags)]
+    evals, episodes = pd.DataFrame(evals), pd.DataFrame(episodes)
+    based = curve.against_baseline(evals, episodes, "none")
+    got = based.set_index(["series", "value", "seed"])
+    assert math.isnan(got.loc[("arm", "none", 0), "base"])
+    # seed 0: both 3, only filter 1, neither 1; seed 1: both 3, only filter 2
+    assert np.allclose(got.loc[("arm", "filter", 0), ["base", "base_lo", "base_hi"]].astype(float),
+                       stats.newcombe_paired(3, 1, 0, 1))
+    assert np.isclose(got.loc[("arm", "filter", 1), "base"], 0.4)
+    assert np.isclose(got.loc[("APF", "filter", 0), "base"], -0.2)
+    row = curve.curve(based).set_index(["series", "value"]).loc[("arm", "filter")]
+    half = scipy.stats.t.ppf(0.975, 1) * np.std([0.2, 0.4], ddof=1) / math.sqrt(2)
+    assert np.allclose([row["base"], row["base_hi"]], [0.3, 0.3 + half])
+    with pytest.raises(LoadError, match="--baseline off"):
+        curve.against_baseline(evals, episodes, "off")

@@ -17,3 +17,18 @@ progress: true
 rollouts: true
 # zstd of the MCAP chunks: fast (level 1) | small (about 15% smaller MCAP, several times the compression time) (ours)
 mcap_compression: fast
+# a safety filter on every UAV's requested velocity before it flies (one linear bound per tree, the ground and each
+# other UAV that keeps the step off it; formation/shield.py): none (the paper's evaluation) | filter | filter_apf
+# (a UAV the filter blocks flies the APF for shield_fallback steps) (ours)
+shield: none
+# gap the filter keeps, surface to surface, m (ours; tuned on the training split)
+shield_margin: 0.003
+# share of the gap beyond the margin a UAV may close in one step, in (0, 1] (ours; 1: the plain one-step filter)
+shield_gamma: 1.0
+# sweeps of Dykstra's projections per step, count (ours)
+shield_sweeps: 10
+# steps a UAV the filter blocks flies the APF instead of its own controller with shield=filter_apf, count (ours;
+# tuned on the training split)
+shield_fallback: 150
+# a UAV is blocked when the filter cuts its request by more than this share of its length, in (0, 1] (ours)
+shield_cut: 0.5
