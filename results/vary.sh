@@ -18,6 +18,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 WANT="to fly (e.g. VALUES=\"v line\")"
+KEY_SHIELD=1
 # shellcheck source=results/task_values.sh
 source results/task_values.sh
 ARMS=${ARMS:-"ours_shared_dagger_own_gru256_rounds6_no_ppo ours_shared_dagger_own_gru128_rounds6_no_ppo

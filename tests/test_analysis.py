@@ -353,7 +353,8 @@ def test_density_flies_the_arms_at_each_number_of_trees_for_the_curve(sweep, tmp
     bad = subprocess.run(["bash", str(ROOT / "results" / "density.sh")], cwd=ROOT, env={**env, "TREES": "ten"},
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and bad.stderr.strip() == "error: TREES: ten is not a number of trees"
-    for more, line in (({"KEY": "pattern"}, "error: KEY: 'pattern' is not an env.* key (e.g. KEY=env.pattern)"),
+    for more, line in (({"KEY": "pattern"}, "error: KEY: 'pattern' is not an env.* key (e.g. KEY=env.pattern) or "
+                                            "eval.shield"),
                        ({"KEY": "env.pattern", "VALUES": "v ../x"}, "error: VALUES: '../x' cannot name a folder")):
         bad = subprocess.run(["bash", str(ROOT / "results" / "vary.sh")], cwd=ROOT, env={**env, **more},
                              capture_output=True, text=True, timeout=60)
@@ -381,7 +382,9 @@ def test_apf_tuning_names_its_best_gains_as_overrides_and_retune_checks_its_inpu
     for more, line in (({"KEY": "env.pattern", "VALUES": ""}, "error: VALUES: give the values of env.pattern to tune "
                                                                "the APF at"),
                        ({"KEY": "pattern", "VALUES": "v"}, "error: KEY: 'pattern' is not an env.* key (e.g. "
-                                                           "KEY=env.pattern)")):
+                                                           "KEY=env.pattern)"),
+                       ({"KEY": "eval.shield", "VALUES": "filter"}, "error: KEY: 'eval.shield' is not an env.* key "
+                                                                    "(e.g. KEY=env.pattern)")):
         bad = subprocess.run(["bash", str(ROOT / "results" / "retune_apf.sh")], cwd=ROOT, env={**env, **more},
                              capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and bad.stderr.strip() == line
