@@ -37,7 +37,7 @@ from formation.metrics import wilson  # noqa: E402
 
 from .load import LoadError, Study, flatten, load, read_yaml  # noqa: E402
 from .report import EXIT_BAD_INPUT, Document, _records, _save, fmt, fmt_ci  # noqa: E402
-from .stats import newcombe_paired, pair_episodes, t_interval  # noqa: E402
+from .stats import newcombe_pairs, pair_episodes, t_interval  # noqa: E402
 
 APF = "APF"
 """The series of the APF's evaluations."""
@@ -96,13 +96,16 @@ def evaluations(study: Study, key: str) -> pd.DataFrame:
         if m["controller"] != "apf":
             mine = episodes[(episodes["job"] == m["job"]) & (episodes["controller"] == m["controller"])]
             theirs = episodes[(episodes["job"] == m["job"]) & (episodes["controller"] == "apf")]
-            pairs = pair_episodes(mine, theirs) if len(theirs) else None
-            if pairs is not None:
-                a, b = pairs["success_a"].astype(bool), pairs["success_b"].astype(bool)
-                row["diff"], row["diff_lo"], row["diff_hi"] = newcombe_paired(
-                    int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()), int((~a & ~b).sum()))
+            row["diff"], row["diff_lo"], row["diff_hi"] = paired_difference(mine, theirs)
         rows.append(row)
     return pd.DataFrame(rows).sort_values(["series", "value", "seed"], kind="stable", ignore_index=True)
+
+
+def paired_difference(mine: pd.DataFrame, theirs: pd.DataFrame) -> tuple[float, float, float]:
+    """Success of ``mine`` minus ``theirs`` on the same episodes with Newcombe's paired interval (diff, lo, hi); NaNs
+    when they did not fly the same episodes."""
+    pairs = pair_episodes(mine, theirs) if len(theirs) else None
+    return (math.nan, math.nan, math.nan) if pairs is None else newcombe_pairs(pairs)
 
 
 def against_baseline(evals: pd.DataFrame, episodes: pd.DataFrame, baseline: str) -> pd.DataFrame:
@@ -124,14 +127,8 @@ def against_baseline(evals: pd.DataFrame, episodes: pd.DataFrame, baseline: str)
         same = at_base & (evals["series"] == row["series"])
         if not row["series"].startswith(APF):
             same &= evals["seed"] == row["seed"]
-        if not same.any():
-            continue
-        pairs = pair_episodes(flown(row), flown(evals[same].iloc[0]))
-        if pairs is None:  # other episodes: nothing to pair
-            continue
-        a, b = pairs["success_a"].astype(bool), pairs["success_b"].astype(bool)
-        evals.loc[i, ["base", "base_lo", "base_hi"]] = newcombe_paired(
-            int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()), int((~a & ~b).sum()))
+        if same.any():
+            evals.loc[i, ["base", "base_lo", "base_hi"]] = paired_difference(flown(row), flown(evals[same].iloc[0]))
     return evals
 
 

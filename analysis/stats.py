@@ -132,6 +132,14 @@ def pair_episodes(a: pd.DataFrame, b: pd.DataFrame, columns: tuple[str, ...] = (
     return None
 
 
+def newcombe_pairs(pairs: pd.DataFrame, confidence: float = 0.95) -> tuple[float, float, float]:
+    """:func:`newcombe_paired` on episodes matched by :func:`pair_episodes` (``success_a``, ``success_b``): the
+    success of A minus B's, (diff, lo, hi)."""
+    a, b = pairs["success_a"].astype(bool), pairs["success_b"].astype(bool)
+    return newcombe_paired(int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()), int((~a & ~b).sum()),
+                           confidence)
+
+
 BOOTSTRAP = 2000
 """Resamples of the paired bootstrap."""
 
@@ -168,9 +176,7 @@ def compare(study: Study, reference: str, confidence: float = 0.95) -> pd.DataFr
         ep, ev = episodes[episodes["group"] == group], evals[evals["group"] == group]
         pairs = pair_episodes(ep, ref_ep)
         if pairs is not None:
-            a, b = pairs["success_a"].astype(bool), pairs["success_b"].astype(bool)
-            diff, lo, hi = newcombe_paired(int((a & b).sum()), int((a & ~b).sum()), int((~a & b).sum()),
-                                           int((~a & ~b).sum()), confidence)
+            diff, lo, hi = newcombe_pairs(pairs, confidence)
             method = f"Newcombe paired (method 10), {len(pairs)} paired episodes"
         elif _same_keys(ep, ref_ep):
             diff, lo, hi = paired_bootstrap(ep, ref_ep, confidence)

@@ -6,6 +6,7 @@ import torch
 
 from formation.config import APFConfig, EnvConfig
 from formation.geodesic import GeodesicFields
+from formation.kernels import selected_trees
 from formation.sim import ForestSim, compiled
 
 
@@ -105,10 +106,7 @@ class APF:
         The gap is the UAV-surface to tree-surface distance: a collision below 0.
         """
         st = sim.state
-        e, n, k = st.tree_idx.shape
-        trees, tree_idx = st.trees.contiguous(), st.tree_idx.contiguous()
-        centres = torch.gather(trees, 1, tree_idx.reshape(e, n * k, 1).expand(-1, -1, 2)).view(e, n, k, 2)
-        vec = pos[..., :2].unsqueeze(2) - centres
+        vec = pos[..., :2].unsqueeze(2) - selected_trees(st.trees.contiguous(), st.tree_idx.contiguous())
         norm = vec.norm(dim=-1)
         gap = norm - self.env.tree_radius - self.env.uav_radius
         return vec / norm.clamp(min=1e-6).unsqueeze(-1), gap

@@ -908,9 +908,9 @@ def make_shield(cfg: Config, apf: APF) -> Shield | None:
     ev = cfg.eval
     if ev.shield == "none":
         return None
-    steps = ev.shield_fallback if ev.shield == "filter_apf" else 0
-    return Shield(cfg.env, ev.shield_margin, ev.shield_gamma, ev.shield_sweeps, fallback=apf, fallback_steps=steps,
-                  cut=ev.shield_cut)
+    handing = ev.shield == "filter_apf"
+    return Shield(cfg.env, ev.shield_margin, ev.shield_gamma, ev.shield_sweeps, fallback=apf if handing else None,
+                  fallback_steps=ev.shield_fallback, cut=ev.shield_cut)
 
 
 def make_frozen_pilots(cfg: Config, policies: dict[int, dict], ensemble: list[dict[int, dict]] | None = None

@@ -112,10 +112,15 @@ def clip_action(actions: torch.Tensor, max_speed: float, ball: bool, dim: int = 
     """
     invalid = ~torch.isfinite(actions).all(dim)
     actions = torch.where(invalid.unsqueeze(dim), torch.zeros_like(actions), actions)
+    return limit_speed(actions, max_speed, ball, dim), invalid
+
+
+def limit_speed(v: torch.Tensor, max_speed: float, ball: bool, dim: int = -1) -> torch.Tensor:
+    """Velocities within the action limits: each axis clipped (box) or the norm (ball); a non-finite velocity stays
+    non-finite (:func:`clip_action` zeroes those first)."""
     if ball:
-        norm = actions.norm(dim=dim, keepdim=True)
-        return actions * (max_speed / norm.clamp(min=max_speed)), invalid
-    return actions.clamp(-max_speed, max_speed), invalid
+        return v * (max_speed / v.norm(dim=dim, keepdim=True).clamp(min=max_speed))
+    return v.clamp(-max_speed, max_speed)
 
 
 def _key_shift(count: int) -> int:
@@ -201,6 +206,12 @@ def _gather_trees(trees: torch.Tensor, tree_idx: torch.Tensor) -> tuple[torch.Te
     k, n, e = tree_idx.shape
     flat = tree_idx.reshape(k * n, e)
     return torch.gather(trees[0], 0, flat).view(k, n, e), torch.gather(trees[1], 0, flat).view(k, n, e)
+
+
+def selected_trees(trees: torch.Tensor, tree_idx: torch.Tensor) -> torch.Tensor:
+    """Axes (E, N, K, 2) of the trees ``tree_idx`` (E, N, K) of env-first ``trees`` (E, T, 2)."""
+    e, n, k = tree_idx.shape
+    return torch.gather(trees, 1, tree_idx.reshape(e, n * k, 1).expand(-1, -1, 2)).view(e, n, k, 2)
 
 
 def _tree_clearances(p0: torch.Tensor, p1: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor, fractions: list[float],

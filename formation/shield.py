@@ -27,26 +27,28 @@ from __future__ import annotations
 import torch
 
 from formation.config import EnvConfig
+from formation.kernels import limit_speed, selected_trees
 
 
 class Shield:
     """Projects every UAV's requested velocity (E, N, 3) onto the set :mod:`formation.shield` describes.
 
-    With a ``fallback`` controller (the APF, ``eval.shield_fallback`` steps > 0): a UAV whose request the filter cut
-    by more than ``cut`` of its length (a request into a tree, or into a gap too narrow to pass) flies the
-    fallback's action instead for the next ``fallback_steps`` steps, filtered too, then its own controller's again.
+    With a ``fallback`` controller (the APF, ``eval.shield=filter_apf``): a UAV whose request the filter cut by more
+    than ``cut`` of its length (a request into a tree, or into a gap too narrow to pass) flies the fallback's action
+    instead for the next ``fallback_steps`` steps, filtered too, then its own controller's again.
     """
 
     def __init__(self, env: EnvConfig, margin: float, gamma: float, sweeps: int, fallback=None,
                  fallback_steps: int = 0, cut: float = 0.5):
+        if fallback is not None and fallback_steps < 1:
+            raise ValueError(f"a fallback flies at least one step, got fallback_steps={fallback_steps}")
         self.env, self.margin, self.gamma, self.sweeps = env, margin, gamma, sweeps
-        self.fallback = fallback if fallback_steps > 0 else None
-        self.fallback_steps, self.cut = fallback_steps, cut
-        self.name = "shield" if self.fallback is None else f"shield_{self.fallback.name}"
+        self.fallback, self.fallback_steps, self.cut = fallback, fallback_steps, cut
+        self.name = "shield" if fallback is None else f"shield_{fallback.name}"
         self.timer: torch.Tensor | None = None
         """Steps each UAV still flies the fallback, (E, N) int64 (None until the first step)."""
-        self.handed = 0
-        """UAV-steps flown by the fallback so far."""
+        self.handed: torch.Tensor | int = 0
+        """UAV-steps flown by the fallback so far (a tensor once counted: no host sync per step)."""
 
     def reset(self, env_ids: torch.Tensor) -> None:
         if self.timer is not None:
@@ -57,9 +59,8 @@ class Shield:
         """The bounds ``a . v <= b`` per UAV: unit normals a (E, N, C, 3) and b (E, N, C), m/s; C = the selected
         trees, the ground, then the N - 1 other UAVs. pos (E, N, 3), trees (E, T, 2), tree_idx (E, N, K)."""
         env, rate = self.env, self.gamma / self.env.dt
-        e, n, k = tree_idx.shape
-        centres = torch.gather(trees, 1, tree_idx.reshape(e, n * k, 1).expand(-1, -1, 2)).view(e, n, k, 2)
-        to_tree = centres - pos[..., :2].unsqueeze(2)
+        e, n, _ = tree_idx.shape
+        to_tree = selected_trees(trees, tree_idx) - pos[..., :2].unsqueeze(2)
         dist = to_tree.norm(dim=-1)
         tree_a = torch.cat((to_tree / dist.clamp(min=1e-6).unsqueeze(-1), torch.zeros_like(dist).unsqueeze(-1)), -1)
         tree_b = rate * (dist - env.tree_radius - env.uav_radius - self.margin)
@@ -80,7 +81,7 @@ class Shield:
 
         A bound already met by the request costs nothing; so far from every obstacle the request passes unchanged
         (after the limits)."""
-        limit = self.env.max_speed
+        limit, ball = self.env.max_speed, self.env.action_limit == "ball"
         sets = a.shape[2] + 1
         x = request
         corrections = [torch.zeros_like(request) for _ in range(sets)]
@@ -88,7 +89,7 @@ class Shield:
             for c in range(sets):
                 y = x + corrections[c]
                 if c == sets - 1:
-                    x = _limit(y, limit, self.env.action_limit == "ball")
+                    x = limit_speed(y, limit, ball)
                 else:
                     ac = a[:, :, c]
                     excess = ((ac * y).sum(-1, keepdim=True) - b[:, :, c:c + 1]).clamp(min=0.0)
@@ -116,16 +117,8 @@ class Shield:
         a, b = self.bounds(pos, trees, tree_idx)
         out = self.project(request, a, b)
         if self.fallback is not None:
-            limited = _limit(request, self.env.max_speed, self.env.action_limit == "ball")
+            limited = limit_speed(request, self.env.max_speed, self.env.action_limit == "ball")
             cut = (out - limited).norm(dim=-1) > self.cut * limited.norm(dim=-1)
             self.timer = torch.where(handed, self.timer - 1, torch.where(cut, self.fallback_steps, 0))
-            self.handed += int(handed.sum())
+            self.handed = self.handed + handed.sum()
         return out
-
-
-def _limit(v: torch.Tensor, limit: float, ball: bool) -> torch.Tensor:
-    """The action limits of :func:`formation.kernels.clip_action`, but a non-finite request stays non-finite (the
-    simulator then fails the episode on it, filtered or not)."""
-    if ball:
-        return v * (limit / v.norm(dim=-1, keepdim=True).clamp(min=limit))
-    return v.clamp(-limit, limit)

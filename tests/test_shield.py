@@ -163,7 +163,7 @@ def test_a_blocked_uav_flies_the_fallback_for_its_steps_then_its_own_again():
     assert flown[0][0, 0, 0].item() < 0.1 and flown[0][0, 0, 1].item() == 0.0  # cut, not yet handed over
     assert all(torch.allclose(f, sideways) for f in flown[1:4])  # the fallback's three steps
     assert flown[4][0, 0, 0].item() < 0.1  # its own request again: blocked again
-    assert torch.allclose(flown[5], sideways) and shield.handed == 4 and shield.name == "shield_constant"
+    assert torch.allclose(flown[5], sideways) and int(shield.handed) == 4 and shield.name == "shield_constant"
     with pytest.raises(ValueError, match="fallback"):
         shield(pos, trees, idx, request)
 
