@@ -6,7 +6,10 @@ Rows: num_envs x torch threads. Columns:
 - ``eager``: the same step without torch.compile;
 - ``naive``: :class:`formation.naive.NaiveForestSim` (sqrt distances, every tree, sorts), eager;
 - ``reference``: the numpy reference (``formation/reference.py``), one env at a time in a Python loop
-  (step + observation; a few envs and steps only: it does not depend on num_envs).
+  (step + observation; a few envs and steps only: it does not depend on num_envs);
+- ``steal``: the share of the machine's CPU time its hypervisor gave to other guests during the compiled column's
+  timed runs (the eager column's with ``--no-compile``), from ``/proc/stat``: on a shared virtual machine a run
+  with steal above a few percent measures the neighbours as much as the step.
 
 Actions are uniform random in [-0.5, 0.5] m/s per axis (so some are clipped and UAVs crash now and then:
 about 2% of the envs end an episode each step and are reset). Each figure is the median of ``--repeats``
@@ -42,9 +45,10 @@ def _actions(num_envs: int, num_uavs: int, count: int = 8) -> list[torch.Tensor]
     return [torch.rand(num_envs, num_uavs, 3, generator=gen) - 0.5 for _ in range(count)]
 
 
-def time_sim(sim: ForestSim, steps: int, repeats: int, warmup: int = 3) -> tuple[float, float]:
+def time_sim(sim: ForestSim, steps: int, repeats: int, warmup: int = 3) -> tuple[float, float, float | None]:
     """(median UAV-steps/s, seconds of the first two calls: the compiled step compiles twice, for a fresh
-    state and for one holding the inference tensors of a step)."""
+    state and for one holding the inference tensors of a step, and the share of CPU time the hypervisor stole
+    during the timed runs: :func:`formation.host.steal_share`)."""
     acts = _actions(sim.num_envs, sim.num_uavs)
     with torch.inference_mode():
         start = time.perf_counter()
@@ -53,13 +57,13 @@ def time_sim(sim: ForestSim, steps: int, repeats: int, warmup: int = 3) -> tuple
         first = time.perf_counter() - start
         for i in range(warmup):
             sim.step(acts[i % len(acts)])
-        rates = []
+        rates, ticks = [], host.cpu_ticks()
         for _ in range(repeats):
             start = time.perf_counter()
             for i in range(steps):
                 sim.step(acts[i % len(acts)])
             rates.append(sim.num_envs * sim.num_uavs * steps / (time.perf_counter() - start))
-    return statistics.median(rates), first
+    return statistics.median(rates), first, host.steal_share(ticks)
 
 
 def time_reference(env: EnvConfig, reward: RewardConfig, envs: int, steps: int, repeats: int) -> float:
@@ -140,20 +144,23 @@ def main() -> None:
             row = {"envs": num_envs, "threads": num_threads, "reference": ref}
             if not args.no_compile:
                 sim = ForestSim(env, reward, num_envs, compile="on")
-                row["compiled"], first = time_sim(sim, steps, args.repeats)
+                row["compiled"], first, row["steal"] = time_sim(sim, steps, args.repeats)
                 compile_times.append((num_envs, num_threads, first))
-            row["eager"], _ = time_sim(ForestSim(env, reward, num_envs), max(5, steps // 4), args.repeats)
+            row["eager"], _, eager_steal = time_sim(ForestSim(env, reward, num_envs), max(5, steps // 4), args.repeats)
+            row.setdefault("steal", eager_steal)
             if not args.no_naive:
-                row["naive"], _ = time_sim(NaiveForestSim(env, reward, num_envs), max(3, steps // 8), args.repeats)
+                row["naive"], _, _ = time_sim(NaiveForestSim(env, reward, num_envs), max(3, steps // 8), args.repeats)
             rows.append(row)
-            print("  " + ", ".join(f"{k}={_fmt(v) if isinstance(v, float) else v}" for k, v in row.items()),
-                  flush=True)
-    print("\nUAV-steps/s (num_envs x 9 UAVs x steps / s), median of", args.repeats, "runs, random actions:\n")
-    print("| num_envs | threads | compiled | eager | naive | numpy reference |")
-    print("|---:|---:|---:|---:|---:|---:|")
+            print("  " + ", ".join(f"{k}={_fmt(v) if k != 'steal' and isinstance(v, float) else v}"
+                                   for k, v in row.items() if k != "steal")
+                  + f", steal={host.steal_text(row['steal'])}", flush=True)
+    print("\nUAV-steps/s (num_envs x 9 UAVs x steps / s), median of", args.repeats, "runs, random actions; steal: the "
+          "share of CPU time the hypervisor took during the first column's timed runs (/proc/stat):\n")
+    print("| num_envs | threads | compiled | eager | naive | numpy reference | steal |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['envs']} | {r['threads']} | {_fmt(r.get('compiled'))} | {_fmt(r.get('eager'))} | "
-              f"{_fmt(r.get('naive'))} | {_fmt(r['reference'])} |")
+              f"{_fmt(r.get('naive'))} | {_fmt(r['reference'])} | {host.steal_text(r['steal'])} |")
     if compile_times:
         print("\nFirst two calls of the compiled step (compile, or load from the inductor cache), s:\n")
         print("| num_envs | threads | first two calls, s |")

@@ -5,18 +5,19 @@
                                           [--apf compiled eager] [--distribution axis rsl]
                                           [--malloc retain|default]
 
-For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env,
-5 epochs, 4 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into
-simulation, teammate inference (APF or the batched frozen policies), the learner's own inference and
-bookkeeping, and the PPO update. ``--mixed-precision off on`` measures both settings of ``ppo.mixed_precision``
+For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env, 5 epochs, 4
+mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into simulation, teammate
+inference (APF or the batched frozen policies), the learner's own inference and bookkeeping, and the PPO update, with
+the share of CPU time the hypervisor stole during the timed iterations (``steal``, :func:`formation.host.steal_share`:
+a shared virtual machine's neighbours). ``--mixed-precision off on`` measures both settings of ``ppo.mixed_precision``
 (bfloat16 autocast in the PPO update); ``--gather once rsl`` measures our mini-batches gathered once per update
 (:func:`formation.chain.gather_once_mini_batches`, the default) against rsl-rl's own generator, which gathers them
-again every epoch (the same batches); ``--apf compiled eager`` measures the APF compiled with the step (what
-training does, ``APF(compile=...)``) against the eager APF; ``--distribution axis rsl`` measures the per-axis
-Gaussian training uses (:class:`formation.noise.AxisGaussianDistribution`) against rsl-rl's own
-``GaussianDistribution`` (the same policy). ``--malloc default`` leaves glibc malloc as it is; training's
-``sim.retain_memory`` (:func:`formation.host.retain_freed_memory`, the default ``retain``) keeps freed memory for
-reuse. It applies to the whole process, so compare the two in separate runs. Prints a markdown table.
+again every epoch (the same batches); ``--apf compiled eager`` measures the APF compiled with the step (what training
+does, ``APF(compile=...)``) against the eager APF; ``--distribution axis rsl`` measures the per-axis Gaussian training
+uses (:class:`formation.noise.AxisGaussianDistribution`) against rsl-rl's own ``GaussianDistribution`` (the same
+policy). ``--malloc default`` leaves glibc malloc as it is; training's ``sim.retain_memory``
+(:func:`formation.host.retain_freed_memory`, the default ``retain``) keeps freed memory for reuse. It applies to the
+whole process, so compare the two in separate runs. Prints a markdown table.
 """
 
 from __future__ import annotations
@@ -85,8 +86,10 @@ def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, m
         mates = [u for u in range(cfg.env.num_uavs) if u != LEARNER]
         pilots.assign(mates, FrozenPolicies({u: policy for u in mates}, torch.device("cpu")))
     # the loop of rsl-rl's OnPolicyRunner.learn, timed part by part
-    rows = []
+    rows, ticks = [], None
     for it in range(iterations + 1):
+        if it == 1:
+            ticks = host.cpu_ticks()
         venv.timing.update(sim=0.0, teammates=0.0)
         start = time.perf_counter()
         collect(runner, venv, cfg.ppo.num_steps_per_env)
@@ -99,6 +102,7 @@ def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, m
     samples = num_envs * cfg.ppo.num_steps_per_env
     med["learner_other"] = med["collect"] - med["sim"] - med["teammates"]
     med["samples_per_s"] = samples / med["total"]
+    med["steal"] = host.steal_share(ticks)
     return med
 
 
@@ -126,8 +130,8 @@ def main() -> None:
           f"malloc {'retains freed memory' if retained else 'default'}, "
           "1 learner + 8 teammates, 24 steps/env, 5x4 updates")
     print("| num_envs | teammates | APF | gather | mixed precision | Gaussian | learner samples/s | sim % "
-          "| teammates % | learner act % | PPO update % | PPO update, s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| teammates % | learner act % | PPO update % | PPO update, s | steal |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for num_envs in args.envs:
         for teammates in ("apf", "policies"):
             apfs = args.apf if teammates == "apf" else args.apf[:1]  # frozen teammates fly no APF
@@ -138,7 +142,8 @@ def main() -> None:
                 kind = "APF" if teammates == "apf" else "8 frozen policies"
                 print(f"| {num_envs} | {kind} | {apf if teammates == 'apf' else '-'} | {gather} | {mixed} | {dist} | "
                       f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
-                      f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} |", flush=True)
+                      f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} | "
+                      f"{host.steal_text(m['steal'])} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from formation import rng
+from formation import host, rng
 from formation.apf import APF
 from formation.config import ChainConfig, Config, PPOConfig, TrainConfig
 from formation.controllers import Pilots
@@ -291,6 +291,8 @@ class ChainTrainer:
                            if cfg.chain.steps_per_stage > 0 else 0)
         self.samples_per_iteration = samples_per_step * cfg.ppo.num_steps_per_env
         self._demonstrations: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._ticks: tuple[int, int] | None = None
+        """CPU time readings (:func:`host.cpu_ticks`) at the last ``train.jsonl`` row or stage start."""
         self.residual = cfg.ppo.residual == "apf"
         """Policies learn a correction to the APF's action (``ppo.residual=apf``)."""
         self.observe_base = cfg.ppo.observe_base
@@ -373,7 +375,7 @@ class ChainTrainer:
                              episode_pool=None if sim is not None else self._hard_pool(), teacher=teacher)
         bar = tqdm(total=self.iterations, desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]", unit="it",
                    disable=not self.progress, leave=True)
-        started = time.time()
+        started, self._ticks = time.time(), host.cpu_ticks()
         done_before = 0
 
         recorder = self._recorder(venv, stage)
@@ -622,7 +624,7 @@ class ChainTrainer:
         self._trim_log(stage, done_before)
         bar = tqdm(total=self.iterations, initial=done_before, unit="it", disable=not self.progress,
                    desc=f"{stage.name} [{stage.index + 1}/{len(self.stages)}]")
-        started = time.time()
+        started, self._ticks = time.time(), host.cpu_ticks()
         recorder = self._recorder(venv, stage)
         for done in range(done_before + 1, self.iterations + 1):
             venv.progress = (done - 1) / self.iterations  # of the stage before this iteration, as in _run_stage
@@ -717,6 +719,8 @@ class ChainTrainer:
         stats = venv.stats.take()
         elapsed = time.time() - started
         iteration_time = info["collect_time"] + info["learn_time"]
+        ticks = host.cpu_ticks()  # the hypervisor's share of the CPU since the last row (a stage's start)
+        steal, self._ticks = host.steal_share(self._ticks, ticks), ticks
         return {
             "stage": stage.index, "uav": stage.uav, "round": stage.round, "iteration": done,
             "learner_steps": done * self.samples_per_iteration,
@@ -724,7 +728,7 @@ class ChainTrainer:
             "mean_reward": sum(rewards) / len(rewards) if rewards else None,
             **stats,
             "samples_per_s": self.samples_per_iteration / max(iteration_time, 1e-9),
-            "collect_s": info["collect_time"], "learn_s": info["learn_time"], "wall_s": elapsed,
+            "collect_s": info["collect_time"], "learn_s": info["learn_time"], "wall_s": elapsed, "steal": steal,
             "action_std": float(info["action_std"].detach().mean()),
             **(runner.anchor.last if getattr(runner, "anchor", None) is not None else {}),
         }

@@ -1,4 +1,5 @@
-"""Process-wide settings of the machine a run uses: torch threads and glibc malloc's handling of freed memory."""
+"""Process-wide settings of the machine a run uses (torch threads, glibc malloc's handling of freed memory), and what
+the machine was doing while a benchmark ran: its description and the CPU time its hypervisor took (steal)."""
 
 from __future__ import annotations
 
@@ -46,6 +47,39 @@ def apply(sim: SimConfig) -> None:
     if sim.retain_memory and not retain_freed_memory():
         warnings.warn("sim.retain_memory: glibc's mallopt is not available here; malloc runs with its defaults",
                       stacklevel=2)
+
+
+def cpu_ticks() -> tuple[int, int] | None:
+    """(stolen, total) CPU time of all CPUs since boot, in clock ticks (``/proc/stat``'s first line); None where
+    there is no such file (not Linux).
+
+    Steal is the time a virtual CPU was ready to run but its hypervisor ran another guest: on a shared 2-core
+    virtual machine it is why the same benchmark runs at a third or at twice the speed within minutes.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    # user nice system idle iowait irq softirq steal (guest time is counted in user)
+    ticks = [int(x) for x in fields[1:9]] + [0] * max(0, 9 - len(fields))
+    return ticks[7], sum(ticks)
+
+
+def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None = None) -> float | None:
+    """The share of CPU time stolen between two :func:`cpu_ticks` readings (``after`` defaults to now), 0-1;
+    None where either is missing or no tick passed (a clock tick is 10 ms: read over a second or more)."""
+    after = cpu_ticks() if after is None else after
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
+
+
+def steal_text(share: float | None) -> str:
+    """A steal share for a table: ``12.3%``, or ``-`` where it could not be read."""
+    return "-" if share is None else f"{100 * share:.1f}%"
 
 
 def describe() -> str:

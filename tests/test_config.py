@@ -154,3 +154,26 @@ def test_retained_memory_is_not_faulted_in_again():
               for mode in ("default", "retain")}
     assert faults["default"] > 5000 and faults["retain"] < faults["default"] / 10, faults
     assert Config().sim.retain_memory
+
+
+def test_steal_share_reads_the_hypervisors_ticks(monkeypatch, tmp_path):
+    """The share of CPU time stolen between two /proc/stat readings: steal over all eight counters; None where a
+    reading is missing or no tick passed."""
+    from formation import host
+
+    assert host.steal_share((10, 1000), (40, 1200)) == pytest.approx(30 / 200)
+    assert host.steal_share((10, 1000), (10, 1000)) is None
+    assert host.steal_share(None, (10, 1000)) is None
+    assert host.steal_text(0.123) == "12.3%" and host.steal_text(None) == "-"
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 5 20 800 3 0 2 70 9 0\ncpu0 50 2 10 400 1 0 1 35 0 0\n")
+    real_open = open
+    monkeypatch.setattr("builtins.open", lambda path, *a, **k: real_open(stat if path == "/proc/stat" else path,
+                                                                           *a, **k))
+    assert host.cpu_ticks() == (70, 100 + 5 + 20 + 800 + 3 + 0 + 2 + 70)  # guest time (9) is already in user
+    stat.write_text("intr 1 2 3\n")
+    assert host.cpu_ticks() is None
+    monkeypatch.undo()
+    if Path("/proc/stat").exists():
+        stolen, total = host.cpu_ticks()
+        assert 0 <= stolen <= total

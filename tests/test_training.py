@@ -298,7 +298,8 @@ def test_tiny_chain_trains_resumes_after_a_kill_and_evaluates(tmp_path):
     rows = [json.loads(line) for line in (run_dir / "train.jsonl").read_text().splitlines()]
     assert {r["stage"] for r in rows} == {0, 1, 2, 3}
     assert {"stage", "uav", "round", "iteration", "learner_steps", "mean_reward", "R_obs", "success_rate",
-            "wall_s"} <= set(rows[-1])
+            "wall_s", "steal"} <= set(rows[-1])
+    assert all(r["steal"] is None or 0 <= r["steal"] <= 1 for r in rows)  # the hypervisor's share since the last row
     for name in ("ppo", "apf"):
         metrics = json.loads((run_dir / "eval" / name / "metrics.json").read_text())
         assert metrics["episodes"] == 6
