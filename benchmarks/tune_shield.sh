@@ -6,8 +6,14 @@
 # Stage 2 (3 configs each): eval.shield=filter_apf, the fallback's steps at stage 1's best, on training seeds 0 and 1's
 # policies with tuning seeds 0 and 1 (seed 1: other episodes, with the policy unfiltered and filtered alone on them).
 # eval.shield_cut stays 0.5 (not swept).
+# `edges` (stage 3, after them): beyond the edges where stages 1 and 2 found their best (margin 0.003 m, fallback
+# 150 steps), and the cut: filter_apf, margin 0.001 / 0.003 m x fallback 150 / 300 / 600 x cut 0.3 / 0.5, on 1000
+# training-split episodes (EPISODES) per config, training seed 0 with tuning seed 0 and training seed 1 with tuning
+# seed 1, each beside the unfiltered policy on the same episodes (26 jobs; JOBS=2 runs two at a time through Hydra's
+# joblib launcher, each on one thread).
 # Each job writes OUT/<stage>/<job>/metrics.json (OUT=multirun/tune_shield); the summary ranks them by success.
 #   bash benchmarks/tune_shield.sh                  # both stages (18 jobs, about 20 minutes on one thread)
+#   bash benchmarks/tune_shield.sh edges            # stage 3 (26 jobs of 1000 episodes)
 #   bash benchmarks/tune_shield.sh summary DIR...   # rank finished sweeps
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -48,6 +54,22 @@ sweep() {  # stage name, then overrides
     hydra.sweep.dir="$OUT/$stage" > "$OUT/$stage.log" 2>&1
 }
 mkdir -p "$OUT"
+if [[ "${1:-}" == edges ]]; then
+  EPISODES=${EPISODES:-1000}
+  JOBS=${JOBS:-1}
+  [[ "$EPISODES" =~ ^[1-9][0-9]*$ && "$JOBS" =~ ^[1-9][0-9]*$ ]] \
+    || { echo "error: EPISODES and JOBS must be positive integers" >&2; exit 2; }
+  launch=(eval.episodes="$EPISODES" eval.batch_size="$EPISODES" sim.threads=1)
+  [[ "$JOBS" == 1 ]] || launch+=(hydra/launcher=joblib hydra.launcher.n_jobs="$JOBS")
+  grid=(eval.shield=filter_apf eval.shield_margin=0.001,0.003 eval.shield_gamma=1.0 eval.shield_fallback=150,300,600
+        eval.shield_cut=0.3,0.5)
+  sweep edges_seed0 "run=$ARM" eval.seed=0 "${launch[@]}" eval.shield=none
+  sweep edges_seed0_grid "run=$ARM" eval.seed=0 "${launch[@]}" "${grid[@]}"
+  sweep edges_seed1 "run=$ARM/seed1" eval.seed=1 "${launch[@]}" eval.shield=none
+  sweep edges_seed1_grid "run=$ARM/seed1" eval.seed=1 "${launch[@]}" "${grid[@]}"
+  summary "$OUT"/edges_seed0 "$OUT"/edges_seed0_grid "$OUT"/edges_seed1 "$OUT"/edges_seed1_grid
+  exit 0
+fi
 sweep seed0 "run=$ARM" eval.seed=0 eval.shield=none
 sweep filter "run=$ARM" eval.seed=0 eval.shield=filter eval.shield_margin=0.003,0.01,0.03 eval.shield_gamma=0.2,0.5,1.0
 sweep filter_apf_seed0 "run=$ARM" eval.seed=0 eval.shield=filter_apf eval.shield_margin=0.003 eval.shield_gamma=1.0 \
