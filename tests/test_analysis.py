@@ -706,3 +706,36 @@ def test_curve_against_a_baseline_value_pairs_each_series_with_itself():
     assert np.allclose([row["base"], row["base_hi"]], [0.3, 0.3 + half])
     with pytest.raises(LoadError, match="--baseline off"):
         curve.against_baseline(evals, episodes, "off")
+
+
+def test_speed_groups_a_runs_iterations_by_the_cpu_time_stolen(tmp_path, capsys):
+    """analysis.speed on a hand-made train.jsonl: the bands' counts, seconds and medians, the time-weighted steal,
+    the stages' seconds; a dir without train.jsonl and bad band edges are one line and exit code 2."""
+    from analysis import speed
+
+    def row(steal, samples, collect, learn):
+        out = {"stage": 0, "iteration": 1, "samples_per_s": samples, "collect_s": collect, "learn_s": learn}
+        return out if steal == "absent" else {**out, "steal": steal}
+
+    rows = [row(0.0, 100.0, 1.0, 1.0), row(0.02, 80.0, 1.0, 2.0), row(0.05, 60.0, 2.0, 2.0),
+            row(0.5, 20.0, 4.0, 6.0), row(None, 50.0, 1.0, 1.0), row("absent", 70.0, 0.4, 0.6)]
+    (tmp_path / "train.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"note": "no timings"}\n')
+    for name, seconds in (("stage00", 10.0), ("stage01", 5.25)):
+        (tmp_path / "stages" / name).mkdir(parents=True)
+        (tmp_path / "stages" / name / "timing.json").write_text(json.dumps({"seconds": seconds}))
+    got = {b["band"]: b for b in speed.bands(speed.load(tmp_path), (0.02, 0.1))}
+    assert list(got) == ["steal <= 2%", "2% < steal <= 10%", "10% < steal", "not recorded"]
+    assert got["steal <= 2%"]["iterations"] == 2 and got["steal <= 2%"]["seconds"] == 5.0
+    assert got["steal <= 2%"]["samples_per_s"] == 90.0 and got["steal <= 2%"]["update_s"] == 1.5
+    assert got["2% < steal <= 10%"]["iterations"] == 1 and got["10% < steal"]["samples_per_s"] == 20.0
+    assert got["not recorded"]["iterations"] == 2
+    assert speed.main([str(tmp_path), "--bands", "0.02", "0.1", "--out", str(tmp_path / "speed.md")]) == 0
+    text = capsys.readouterr().out
+    assert "6 PPO iterations: 22 s (9 s collecting, 13 s updating); median 65 learner samples/s" in text
+    assert "the stages took 15 s in all" in text  # 15.25 s
+    # weighted by seconds: (0 * 2 + 0.02 * 3 + 0.05 * 4 + 0.5 * 10) / 19
+    assert f"{100 * (0.02 * 3 + 0.05 * 4 + 0.5 * 10) / 19:.1f}% (time-weighted mean over 4 iterations)" in text
+    assert (tmp_path / "speed.md").read_text() == text
+    assert speed.main([str(tmp_path / "stages")]) == report.EXIT_BAD_INPUT
+    assert speed.main([str(tmp_path), "--bands", "0.1", "0.05"]) == report.EXIT_BAD_INPUT
+    assert "error: --bands" in capsys.readouterr().err
