@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -124,6 +125,7 @@ def task(dcfg: DictConfig) -> None:
     except ConfigError as err:
         common.fail(str(err))
     host.apply(cfg.sim)
+    started, ticks = time.time(), host.cpu_ticks()
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     prepare_run_dir(run_dir, cfg, dcfg)
     trainer = ChainTrainer(cfg, run_dir, progress=True, stage_eval=stage_evaluator(cfg))
@@ -134,7 +136,11 @@ def task(dcfg: DictConfig) -> None:
         common.fail(str(err))
     if cfg.final_eval:
         final_evaluation(cfg, run_dir, policies)
-    print(f"run finished: {run_dir}")
+    steal = host.steal_share(ticks)
+    # the wall time depends on the machine as much as on the run: on a shared virtual machine the hypervisor's share
+    print(f"run finished: {run_dir} ({time.time() - started:.0f} s"
+          + ("" if steal is None else f"; the hypervisor took {host.steal_text(steal)} of the CPU time meanwhile")
+          + ")")
 
 
 if __name__ == "__main__":
