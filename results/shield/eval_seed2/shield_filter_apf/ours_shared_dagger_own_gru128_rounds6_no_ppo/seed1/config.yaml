@@ -1,0 +1,182 @@
+env:
+  num_uavs: 9
+  num_trees: 40
+  tree_radius: 0.2
+  tree_height: 8.0
+  uav_radius: 0.1
+  forest_x:
+  - 0.5
+  - 6.5
+  forest_y:
+  - -4.0
+  - 4.0
+  tree_clearance_margin: 0.15
+  min_tree_gap: 0.0
+  start_center:
+  - 0.0
+  - 0.0
+  - 2.5
+  target_dx:
+  - 5.0
+  - 6.0
+  target_dy:
+  - -2.0
+  - 2.0
+  target_dz:
+  - -2.0
+  - 2.0
+  min_target_z: 0.5
+  pattern: grid3x3_yz
+  spacing: 0.6
+  dt: 0.1
+  max_speed: 0.4
+  action_limit: box
+  leader_speed: 0.4
+  reach_radius: 0.2
+  max_steps: 500
+  path_samples: 5
+  sense_radius: 1.5
+  obs_trees: 6
+  normalize_dir: false
+  ground_collision: true
+reward:
+  near_band: 0.35
+  danger_band: 0.22
+  near_penalty: -10.0
+  danger_penalty: -50.0
+  uav_penalties: true
+  alpha: 0.1
+  beta: 0.05
+  formation_eps: 0.01
+  velocity_bonus: 1.5
+  velocity_tolerance: 0.05
+  obstacle_scale: 0.005
+  collision_penalty: -100.0
+  progress_weight: 25.0
+  arrival_bonus: 0.0
+  collision_ends_episode: true
+  teammate_crash: terminal
+heuristic:
+  lam: 0.05
+  schedule: constant
+  eps: 1.0e-06
+apf:
+  k_slot: 1.2
+  k_target: 0.15
+  k_tree: 0.05
+  tree_influence: 0.1
+  k_uav: 0.03
+  uav_influence: 0.4
+  escape: true
+  escape_window: 20
+  escape_progress: 0.19
+  escape_min_distance: 0.3
+  escape_steps: 100
+  escape_gap: 0.05
+  escape_leave: 0.19
+  escape_softness: 0.02
+  escape_gain: 2.0
+  goal_taper: 0.0
+  output: scale
+  goal: target
+  geodesic_cell: 0.1
+  geodesic_band: 0.3
+  geodesic_cost: 3.0
+  geodesic_map: forest
+eval:
+  episodes: 1000
+  seed: 2
+  split: eval
+  batch_size: 1000
+  progress: true
+  rollouts: true
+  mcap_compression: fast
+sim:
+  device: cpu
+  compile: auto
+  threads: 1
+  retain_memory: true
+chain:
+  mode: simultaneous_shared
+  order: null
+  steps_per_stage: 0
+  rounds: 3
+  stage_eval_episodes: 100
+  stage_eval_fresh: false
+  warm_start: false
+  imitation_steps: 128000
+  imitation_epochs: 10
+  imitation_rounds: 6
+  imitation_round_epochs: 5
+  anchor_lr: 0.0
+  anchor_until: 1.0
+  anchor_epochs: 1
+  critic_warmup: 10
+  rollout_every: 0
+  select_every: 0
+  select_margin: 0.0
+  hard_fraction: 0.0
+  hard_screen: 4000
+  init_run: null
+  continue_episodes: false
+ppo:
+  learning_rate: 0.001
+  gamma: 0.99
+  lam: 0.95
+  clip_param: 0.2
+  clip_value_loss: true
+  num_learning_epochs: 5
+  num_mini_batches: 4
+  entropy_coef: 0.0
+  value_loss_coef: 1.0
+  reward_scale: 1.0
+  max_grad_norm: 1.0
+  schedule: adaptive
+  desired_kl: 0.01
+  hidden_dims:
+  - 64
+  - 64
+  activation: relu
+  init_std: 0.3
+  std: axis
+  min_std: 0.0
+  noise_correlation: 0.0
+  obs_normalization: true
+  freeze_normalizer: false
+  rnn_hidden_dim: 128
+  residual: none
+  observe_base: false
+  observe_escape: false
+  observe_route: false
+  residual_from_step: 0
+  mixed_precision: false
+  num_envs: 256
+  num_steps_per_env: 24
+  save_interval: 50
+expert:
+  k_slot: 0.0
+  k_target: 0.4
+  k_tree: 0.05
+  tree_influence: 0.03
+  k_uav: 0.03
+  uav_influence: 0.4
+  escape: false
+  escape_window: 20
+  escape_progress: 0.19
+  escape_min_distance: 0.3
+  escape_steps: 100
+  escape_gap: 0.05
+  escape_leave: 0.19
+  escape_softness: 0.02
+  escape_gain: 2.0
+  goal_taper: 0.0
+  output: scale
+  goal: geodesic
+  geodesic_cell: 0.1
+  geodesic_band: 0.3
+  geodesic_cost: 3.0
+  geodesic_map: own
+seed: 1
+resume: false
+overwrite: false
+final_eval: true
