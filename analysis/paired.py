@@ -20,7 +20,7 @@ import pandas as pd
 from formation.metrics import wilson
 
 from .load import LoadError, read_jsonl
-from .report import EXIT_BAD_INPUT
+from .report import EXIT_BAD_INPUT, emit
 from .stats import newcombe_paired
 
 KEY = ["split", "seed", "episode"]
@@ -91,10 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     except LoadError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(text, end="")
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+    emit(text, args.out)
     return 0
 
 

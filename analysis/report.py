@@ -48,6 +48,14 @@ ROWS = (("success", "success rate", "%"), ("path_cost", "path cost, m (all UAVs;
 EXIT_BAD_INPUT = 2
 
 
+def emit(text: str, out: Path | None) -> None:
+    """Print a command's Markdown and, with ``out``, also write it there (its folder made as needed)."""
+    print(text, end="")
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+
+
 def fmt(value, kind: str = "") -> str:
     """A number for a table: rates as percent (kind "%"), else 3 significant decimals; "n/a" for nan/None."""
     if value is None or (isinstance(value, float) and math.isnan(value)):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .load import LoadError, read_jsonl
-from .report import EXIT_BAD_INPUT
+from .report import EXIT_BAD_INPUT, emit
 
 BANDS = (0.02, 0.10, 0.25)
 """Upper edges of the steal bands (shares of CPU time), the last band open above the last edge."""
@@ -111,10 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     except LoadError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(text, end="")
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+    emit(text, args.out)
     return 0
 
 
