@@ -89,12 +89,12 @@ def train_ours(cfg: TrainConfig, iterations: int, compile_mode: str) -> tuple[di
             venv.step(torch.zeros(num_envs, 3))
     warmup = time.perf_counter() - started
     runner = StageRunner(venv, train_cfg_dict(cfg.ppo), None, "cpu")
-    start = time.perf_counter()
+    start, ticks = time.perf_counter(), host.cpu_ticks()
     with contextlib.redirect_stdout(io.StringIO()):
         runner.learn(iterations)
     seconds = time.perf_counter() - start
     policy = policy_from_actor(runner.alg.get_policy(), cfg.ppo.activation)
-    return policy, {"train_s": seconds, "warmup_s": warmup}
+    return policy, {"train_s": seconds, "warmup_s": warmup, "steal": host.steal_share(ticks)}
 
 
 # ------------------------------------------------------------------ SB3 on the Gymnasium id
@@ -153,9 +153,9 @@ def train_sb3(cfg: TrainConfig, iterations: int, args: argparse.Namespace) -> tu
                 policy_kwargs={"net_arch": {"pi": list(cfg.ppo.hidden_dims), "vf": list(cfg.ppo.hidden_dims)},
                                "activation_fn": torch.nn.ReLU, "log_std_init": math.log(cfg.ppo.init_std)})
     samples = iterations * n_steps * args.sb3_envs
-    start = time.perf_counter()
+    start, ticks = time.perf_counter(), host.cpu_ticks()
     model.learn(total_timesteps=samples)
-    seconds = time.perf_counter() - start
+    seconds, steal = time.perf_counter() - start, host.steal_share(ticks)
     policy = sb3_policy(model)
     check = torch.randn(64, policy["weights"][0].shape[1])
     ours = policy_forward(policy, check).clamp(-cfg.env.max_speed, cfg.env.max_speed).numpy()
@@ -164,7 +164,7 @@ def train_sb3(cfg: TrainConfig, iterations: int, args: argparse.Namespace) -> tu
         raise RuntimeError("the SB3 actor did not convert to a policy file faithfully")
     vec.close()
     return policy, {"train_s": seconds, "warmup_s": warmup, "samples": samples, "n_steps": n_steps,
-                    "batch_size": batch_size}
+                    "batch_size": batch_size, "steal": steal}
 
 
 def evaluate(cfg: TrainConfig, policy: dict | None, episodes: int, seed: int) -> dict:
@@ -242,6 +242,8 @@ def main() -> None:
     print("| learner samples | " + " | ".join(f"{results[k]['samples']:,}" for k in keys) + " |")
     print("| training wall time, s | " + " | ".join(f"{results[k]['train_s']:.1f}" for k in keys) + " |")
     print("| learner samples/s | " + " | ".join(f"{results[k]['samples_per_s']:,.0f}" for k in keys) + " |")
+    print("| CPU time the hypervisor stole meanwhile | "
+          + " | ".join(host.steal_text(results[k].get("steal")) for k in keys) + " |")
     if "ratio_samples_per_s" in results:
         print(f"| ratio (ours / SB3) | 1x | **{results['ratio_samples_per_s']:.1f}x** |")
     print(f"| formation success, {args.eval_episodes} eval episodes (seed {args.eval_seed}) | "
