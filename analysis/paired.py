@@ -20,7 +20,7 @@ import pandas as pd
 from formation.metrics import wilson
 
 from .load import LoadError, read_jsonl
-from .report import EXIT_BAD_INPUT, emit
+from .report import answer
 from .stats import newcombe_paired
 
 KEY = ["split", "seed", "episode"]
@@ -82,17 +82,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the table to this Markdown file")
     args = parser.parse_args(argv)
     names = args.names or [str(p) for p in args.evaluations]
-    try:
+
+    def build() -> str:
         if len(names) != len(args.evaluations):
             raise LoadError(f"--names: {len(names)} names for {len(args.evaluations)} evaluations")
         if len(set(names)) != len(names):
             raise LoadError("two evaluations have the same name: give --names")
-        text = markdown(table({n: episodes(p) for n, p in zip(names, args.evaluations, strict=True)}))
-    except LoadError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    emit(text, args.out)
-    return 0
+        return markdown(table({n: episodes(p) for n, p in zip(names, args.evaluations, strict=True)}))
+
+    return answer(build, args.out)
 
 
 if __name__ == "__main__":

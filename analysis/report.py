@@ -22,6 +22,7 @@ import html
 import json
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -48,12 +49,19 @@ ROWS = (("success", "success rate", "%"), ("path_cost", "path cost, m (all UAVs;
 EXIT_BAD_INPUT = 2
 
 
-def emit(text: str, out: Path | None) -> None:
-    """Print a command's Markdown and, with ``out``, also write it there (its folder made as needed)."""
+def answer(build: Callable[[], str], out: Path | None) -> int:
+    """A command's exit code: print the Markdown ``build`` makes and, with ``out``, also write it there (its folder
+    made as needed), 0; or where its input is bad (:class:`LoadError`), one line on stderr and ``EXIT_BAD_INPUT``."""
+    try:
+        text = build()
+    except LoadError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     print(text, end="")
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
+    return 0
 
 
 def fmt(value, kind: str = "") -> str:

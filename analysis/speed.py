@@ -14,6 +14,7 @@ was held back by the machine it ran on, not by its code. Exit code 2 with one li
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -21,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .load import LoadError, read_jsonl
-from .report import EXIT_BAD_INPUT, emit
+from .report import answer
 
 BANDS = (0.02, 0.10, 0.25)
 """Upper edges of the steal bands (shares of CPU time), the last band open above the last edge."""
@@ -42,13 +43,9 @@ def bands(rows: list[dict], edges: tuple[float, ...] = BANDS) -> list[dict]:
     """Per steal band (and one for rows without steal): iterations, seconds, median samples/s and update seconds."""
     if any(b <= a for a, b in zip(edges, edges[1:], strict=False)) or any(not 0 < e < 1 for e in edges):
         raise LoadError(f"--bands: edges must rise strictly inside (0, 1), got {list(edges)}")
-    limits = [0.0, *edges, math.inf]
-    groups: list[tuple[str, list[dict]]] = []
-    for lo, hi in zip(limits[:-1], limits[1:], strict=True):
-        label = (f"steal <= {100 * hi:g}%" if lo == 0 else f"{100 * lo:g}% < steal" +
-                 ("" if hi == math.inf else f" <= {100 * hi:g}%"))
-        groups.append((label, [r for r in rows if r.get("steal") is not None
-                               and (lo < r["steal"] or lo == 0) and r["steal"] <= hi]))
+    limits = [-math.inf, *edges, math.inf]  # each band lo < steal <= hi
+    groups = [(_band_label(lo, hi), [r for r in rows if r.get("steal") is not None and lo < r["steal"] <= hi])
+              for lo, hi in zip(limits[:-1], limits[1:], strict=True)]
     groups.append(("not recorded", [r for r in rows if r.get("steal") is None]))
     out = []
     for label, group in groups:
@@ -61,6 +58,12 @@ def bands(rows: list[dict], edges: tuple[float, ...] = BANDS) -> list[dict]:
     return out
 
 
+def _band_label(lo: float, hi: float) -> str:
+    """``steal <= 2%``, ``2% < steal <= 10%``, ``25% < steal``."""
+    return " ".join(([f"{100 * lo:g}% <"] if lo > -math.inf else []) + ["steal"]
+                    + ([f"<= {100 * hi:g}%"] if hi < math.inf else []))
+
+
 def summary(run_dir: Path, edges: tuple[float, ...] = BANDS) -> str:
     rows = load(run_dir)
     seconds = sum(r["collect_s"] + r["learn_s"] for r in rows)
@@ -69,9 +72,9 @@ def summary(run_dir: Path, edges: tuple[float, ...] = BANDS) -> str:
     lines = [f"# {run_dir}", "",
              f"{len(rows)} PPO iterations: {seconds:.0f} s ({collect:.0f} s collecting, {seconds - collect:.0f} s "
              f"updating); median {np.median([r['samples_per_s'] for r in rows]):,.0f} learner samples/s"]
-    wall = _wall(run_dir)
-    if wall is not None:
-        lines[-1] += f"; the stages took {wall:.0f} s in all (their timing.json)"
+    stages = stage_seconds(run_dir)
+    if stages is not None:
+        lines[-1] += f"; the stages took {stages:.0f} s in all (their timing.json)"
     if weighted:
         share = sum(s * t for s, t in weighted) / sum(t for _, t in weighted)
         lines.append(f"CPU time stolen by the hypervisor during them: {100 * share:.1f}% (time-weighted mean over "
@@ -84,10 +87,8 @@ def summary(run_dir: Path, edges: tuple[float, ...] = BANDS) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _wall(run_dir: Path) -> float | None:
+def stage_seconds(run_dir: Path) -> float | None:
     """The stages' seconds, summed over their ``timing.json`` (set-up, iterations, the quick evaluation)."""
-    import json
-
     total, found = 0.0, False
     for path in sorted((run_dir / "stages").glob("*/timing.json")):
         try:
@@ -106,13 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="upper edges of the steal bands, shares of CPU time (default: 0.02 0.1 0.25)")
     parser.add_argument("--out", type=Path, default=None, help="also write the summary to this Markdown file")
     args = parser.parse_args(argv)
-    try:
-        text = summary(args.run_dir, tuple(args.bands))
-    except LoadError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    emit(text, args.out)
-    return 0
+    return answer(lambda: summary(args.run_dir, tuple(args.bands)), args.out)
 
 
 if __name__ == "__main__":
