@@ -13,8 +13,10 @@ Rows: num_envs x torch threads. Columns:
 
 Actions are uniform random in [-0.5, 0.5] m/s per axis (so some are clipped and UAVs crash now and then:
 about 2% of the envs end an episode each step and are reset). Each figure is the median of ``--repeats``
-timed runs after warm-up. Compile time (first call, per shape and thread count) is reported apart; inductor
-caches compiled code on disk, so a second run of this script compiles much faster.
+timed runs (each about ``--run-seconds``, 0.25 s) after a warm-up (``--warmup-seconds``, 0.5 s; for the compiled
+column after ``--settle`` seconds, 2, of sleep that let the compile workers go idle). Compile time (first call,
+per shape and thread count) is reported apart; inductor caches compiled code on disk, so a second run of this script
+compiles much faster.
 
     .venv/bin/python benchmarks/sim_throughput.py            # full table, a few minutes
     .venv/bin/python benchmarks/sim_throughput.py --quick    # 64 and 1024 envs, 2 threads
@@ -45,25 +47,35 @@ def _actions(num_envs: int, num_uavs: int, count: int = 8) -> list[torch.Tensor]
     return [torch.rand(num_envs, num_uavs, 3, generator=gen) - 0.5 for _ in range(count)]
 
 
-def time_sim(sim: ForestSim, steps: int, repeats: int, warmup: int = 3) -> tuple[float, float, float | None]:
-    """(median UAV-steps/s, seconds of the first two calls: the compiled step compiles twice, for a fresh
-    state and for one holding the inference tensors of a step, and the share of CPU time the hypervisor stole
-    during the timed runs: :func:`formation.host.steal_share`)."""
+def time_sim(sim: ForestSim, repeats: int, run_seconds: float = 0.25, warmup_seconds: float = 0.5,
+             settle: float = 0.0) -> tuple[float, float, float | None, int]:
+    """(median UAV-steps/s, seconds of the first two calls, the share of CPU time the hypervisor stole during the
+    timed runs (:func:`formation.host.steal_share`), steps per timed run).
+
+    The first two calls compile (a fresh state, then one holding the inference tensors of a step); ``settle``
+    seconds of sleep after them let inductor's compile workers go idle. A warm-up of ``warmup_seconds`` (at least
+    3 steps) follows, whose pace sets the steps of each timed run so that it lasts about ``run_seconds`` (a fixed
+    count of steps, as before, made runs of about 30 ms at 1024 envs once the compiled step got fast)."""
     acts = _actions(sim.num_envs, sim.num_uavs)
     with torch.inference_mode():
         start = time.perf_counter()
         sim.step(acts[0])
         sim.step(acts[1])
         first = time.perf_counter() - start
-        for i in range(warmup):
-            sim.step(acts[i % len(acts)])
+        if settle:
+            time.sleep(settle)
+        done, start = 0, time.perf_counter()
+        while done < 3 or time.perf_counter() - start < warmup_seconds:
+            sim.step(acts[done % len(acts)])
+            done += 1
+        steps = max(3, round(run_seconds * done / (time.perf_counter() - start)))
         rates, ticks = [], host.cpu_ticks()
         for _ in range(repeats):
             start = time.perf_counter()
             for i in range(steps):
                 sim.step(acts[i % len(acts)])
             rates.append(sim.num_envs * sim.num_uavs * steps / (time.perf_counter() - start))
-    return statistics.median(rates), first, host.steal_share(ticks)
+    return statistics.median(rates), first, host.steal_share(ticks), steps
 
 
 def time_reference(env: EnvConfig, reward: RewardConfig, envs: int, steps: int, repeats: int) -> float:
@@ -125,11 +137,17 @@ def main() -> None:
     parser.add_argument("--envs", type=int, nargs="*", default=None, help="num_envs values")
     parser.add_argument("--threads", type=int, nargs="*", default=None, help="torch thread counts")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--run-seconds", type=float, default=0.25, help="about how long each timed run lasts")
+    parser.add_argument("--warmup-seconds", type=float, default=0.5, help="untimed steps before the timed runs")
+    parser.add_argument("--settle", type=float, default=2.0,
+                        help="seconds of sleep after compiling, before the warm-up (inductor's workers go idle)")
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled column")
     parser.add_argument("--no-naive", action="store_true", help="skip the naive column")
     parser.add_argument("--exactness", type=int, default=0, metavar="STEPS",
                         help="also measure the K-nearest path check against all trees over STEPS steps of 1024 envs")
     args = parser.parse_args()
+    if args.repeats < 1 or args.run_seconds <= 0 or args.warmup_seconds < 0 or args.settle < 0:
+        parser.error("--repeats must be at least 1, --run-seconds positive, --warmup-seconds and --settle not negative")
     envs = args.envs or ([64, 1024] if args.quick else [1, 64, 256, 1024, 4096])
     threads = args.threads or ([2] if args.quick else [1, 2])
     env, reward = EnvConfig(), RewardConfig()
@@ -139,17 +157,16 @@ def main() -> None:
         torch.set_num_threads(num_threads)
         ref = time_reference(env, reward, envs=4, steps=3, repeats=3)
         for num_envs in envs:
-            # about 0.2 s of work per timed run for the fast columns
-            steps = max(5, min(200, 2_000_000 // (num_envs * env.num_uavs * 10) + 5))
             row = {"envs": num_envs, "threads": num_threads, "reference": ref}
+            timing = {"repeats": args.repeats, "run_seconds": args.run_seconds, "warmup_seconds": args.warmup_seconds}
             if not args.no_compile:
                 sim = ForestSim(env, reward, num_envs, compile="on")
-                row["compiled"], first, row["steal"] = time_sim(sim, steps, args.repeats)
+                row["compiled"], first, row["steal"], row["steps"] = time_sim(sim, settle=args.settle, **timing)
                 compile_times.append((num_envs, num_threads, first))
-            row["eager"], _, eager_steal = time_sim(ForestSim(env, reward, num_envs), max(5, steps // 4), args.repeats)
+            row["eager"], _, eager_steal, _ = time_sim(ForestSim(env, reward, num_envs), **timing)
             row.setdefault("steal", eager_steal)
             if not args.no_naive:
-                row["naive"], _, _ = time_sim(NaiveForestSim(env, reward, num_envs), max(3, steps // 8), args.repeats)
+                row["naive"], _, _, _ = time_sim(NaiveForestSim(env, reward, num_envs), **timing)
             rows.append(row)
             print("  " + ", ".join(f"{k}={_fmt(v) if k != 'steal' and isinstance(v, float) else v}"
                                    for k, v in row.items() if k != "steal")
