@@ -10,13 +10,22 @@ while the hypervisor ran another guest, from ``/proc/stat``). Then the median ov
 blocks with at most ``--quiet`` steal (default 2%), and Spearman's rank correlation between steal and speed
 (scipy). On a shared virtual machine the first median says what an hour of it gives, the second what the code
 does when the machine is its own. ``--plot`` saves the blocks as a scatter (matplotlib).
-"""
+
+``--processes K`` runs the blocks in K fresh processes, one after another (each its own simulator, its compiled code
+loaded from inductor's disk cache), and adds each process's median and a one-way analysis of variance of the
+blocks' speeds between processes (scipy's ``f_oneway``) with the share of the variance that lies between them
+(the intraclass correlation). On this machine consecutive processes, seconds apart, differ more than the blocks within
+one, so one process's figure can be far from the next one's (the processes run one after another, so this cannot tell
+a process's own effect, such as where its memory lies, from the host's drift between them)."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -50,6 +59,43 @@ def blocks(num_envs: int, count: int, steps: int) -> list[tuple[float, float | N
     return out
 
 
+def in_processes(args: argparse.Namespace) -> list[list[tuple[float, float | None]]]:
+    """The blocks of each of ``args.processes`` child processes, run one after another."""
+    groups = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.processes):
+            out = Path(tmp) / f"rows{i}.json"
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--envs", str(args.envs), "--threads",
+                   str(args.threads), "--blocks", str(args.blocks), "--steps", str(args.steps), "--rows-json", str(out)]
+            print(f"process {i + 1} of {args.processes}:", flush=True)
+            subprocess.run(cmd, check=True, stdout=sys.stdout, stderr=sys.stderr)
+            groups.append([tuple(row) for row in json.loads(out.read_text())])
+    return groups
+
+
+def between(groups: list[list[tuple[float, float | None]]]) -> None:
+    """Print each process's median and how much of the blocks' spread lies between the processes."""
+    from scipy.stats import f_oneway
+
+    medians = [statistics.median(r for r, _ in g) for g in groups]
+    for i, (g, m) in enumerate(zip(groups, medians, strict=True)):
+        steal = [s for _, s in g if s is not None]
+        print(f"process {i + 1}: median {m / 1e6:.2f} M (min {min(r for r, _ in g) / 1e6:.2f}, max "
+              f"{max(r for r, _ in g) / 1e6:.2f}); median steal "
+              f"{host.steal_text(statistics.median(steal)) if steal else '-'}")
+    print(f"median of the {len(groups)} processes' medians: {statistics.median(medians) / 1e6:.2f} M "
+          f"(min {min(medians) / 1e6:.2f}, max {max(medians) / 1e6:.2f})")
+    size = len(groups[0])
+    if size < 2:
+        return
+    test = f_oneway(*[[r / 1e6 for r, _ in g] for g in groups])
+    within = statistics.mean(statistics.variance([r / 1e6 for r, _ in g]) for g in groups)
+    spread = statistics.variance([m / 1e6 for m in (statistics.mean(r for r, _ in g) for g in groups)])
+    share = max(0.0, spread - within / size) / (max(0.0, spread - within / size) + within)
+    print(f"between processes: F = {test.statistic:.1f} (p = {test.pvalue:.1e}); share of the blocks' variance "
+          f"between processes (intraclass correlation) {share:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", type=int, default=1024)
@@ -58,14 +104,25 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="steps per block")
     parser.add_argument("--quiet", type=float, default=0.02, help="steal share at most which a block counts as quiet")
     parser.add_argument("--plot", type=Path, default=None, help="save a scatter of speed against steal here")
+    parser.add_argument("--processes", type=int, default=1, help="run the blocks in this many fresh processes")
+    parser.add_argument("--rows-json", type=Path, default=None, help=argparse.SUPPRESS)  # a child's blocks go here
     args = parser.parse_args()
-    if args.blocks < 1 or args.steps < 1:
-        parser.error("--blocks and --steps must be at least 1")
+    if args.blocks < 1 or args.steps < 1 or args.processes < 1:
+        parser.error("--blocks, --steps and --processes must be at least 1")
     if host.cpu_ticks() is None:
         parser.error("no /proc/stat here: the steal cannot be read on this system")
     torch.set_num_threads(args.threads)
-    print(f"# {host.describe()}, {args.threads} threads, {args.envs} envs, {args.steps} steps per block", flush=True)
-    rows = blocks(args.envs, args.blocks, args.steps)
+    print(f"# {host.describe()}, {args.threads} threads, {args.envs} envs, {args.steps} steps per block"
+          + (f", {args.processes} processes" if args.processes > 1 else ""), flush=True)
+    if args.processes > 1:
+        groups = in_processes(args)
+        rows = [row for group in groups for row in group]
+        between(groups)
+    else:
+        rows = blocks(args.envs, args.blocks, args.steps)
+    if args.rows_json is not None:
+        args.rows_json.write_text(json.dumps(rows))
+        return
     rates = [r for r, _ in rows]
     quiet = [r for r, s in rows if s is not None and s <= args.quiet]
     measured = [(r, s) for r, s in rows if s is not None]
