@@ -137,8 +137,9 @@ class ForestEnv(gym.Env):
         r = self.reward_cfg
         extra = shaping(result.cause[0, i], result.success[0], before, after, r.collision_penalty,
                         r.progress_weight, r.arrival_bonus)
-        reward = float(result.terms[0, i].sum() + extra)
-        info = {"terms": dict(zip(TERMS, result.terms[0, i].tolist(), strict=True)),
+        terms = result.terms[0, i].contiguous()  # a strided view of the outcome: sum a contiguous copy
+        reward = float(terms.sum() + extra)
+        info = {"terms": dict(zip(TERMS, terms.tolist(), strict=True)),
                 "cause": CAUSES[int(result.cause[0, i])], "success": bool(result.success[0])}
         return self._obs(), reward, bool(result.terminated[0]), bool(result.timeout[0]), info
 
@@ -231,7 +232,7 @@ class ForestVectorEnv(gym.vector.VectorEnv):
         cause = result.cause[:, i]
         extra = learner_shaping(sim, full[:, i: i + 1], start, target, cause.unsqueeze(-1),
                                 result.success.unsqueeze(-1), self.reward_cfg)[:, 0]
-        terms = torch.where(restarting.unsqueeze(-1), 0.0, result.terms[:, i])
+        terms = torch.where(restarting.unsqueeze(-1), 0.0, result.terms[:, i].contiguous())
         cause = torch.where(restarting, 0, cause)
         reward = torch.where(restarting, 0.0, terms.sum(-1) + extra).cpu().numpy().astype(np.float64)
         terminated, truncated = result.terminated.cpu().numpy(), result.timeout.cpu().numpy()

@@ -514,7 +514,8 @@ class Layouts(NamedTuple):
 
 class Outcome(NamedTuple):
     """One step's per-env outcome (``sim.StepResult``). Episode figures are meaningful where ``done``; they
-    are taken before the reset."""
+    are taken before the reset. From :func:`sim_step` the fields of more than one axis are env-first views of
+    env-last memory (not contiguous): copy a selection (``.contiguous()``) before summing over its last axis."""
 
     terms: torch.Tensor
     """Reward terms per UAV (R_obs, R_pc, R_fc, R_vs). Shape: (E, N, 4)."""
@@ -640,14 +641,17 @@ def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, wat
     compiled version) on env-last tensors, so that compiled code loops over envs innermost (vectorised). The
     state comes back as env-first views of env-last memory, so the next step's packing
     (``env_last(x).contiguous()``) copies nothing; an input in another layout (a fresh state) is copied once.
-    The outcome comes back env-first and contiguous (its consumers sum reward terms: the same float sums as
-    ever). Packing and views are eager: inside a compiled graph each output view would cost more than the view.
+    The outcome comes back env-first too, as views of env-last memory (its fields of more than one axis, ``terms``,
+    ``cause``, ``term_sums`` and ``reached``, are not contiguous: their env-first copies cost about 15% of the step).
+    A consumer that reduces over a float field's last axis takes a contiguous copy of what it selects first (a
+    strided reduction may add in another order), so every sum is the one of a contiguous outcome, bit for bit.
+    Packing and views are eager: inside a compiled graph each output view would cost more than the view.
     """
     packed = EpisodeState(*(env_last(x).contiguous() for x in st))
     new, obs, outcome, final = step_t(packed, env_last(actions).contiguous(), env_last(offsets).unsqueeze(-1),
                                       watched.unsqueeze(-1), layouts, slot0, next_episode, prm, op, max_steps,
                                       reset_finished, final_obs)
-    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_first(x) for x in outcome)), final
+    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_last(x) for x in outcome)), final
 
 
 # ---------------------------------------------------------------------------------------------- reset layouts

@@ -155,7 +155,7 @@ class LearnerVecEnv(VecEnv):
             self.teacher.reset(finished)
         self.timing["teammates"] += t1 - t0
         self.timing["sim"] += t2 - t1
-        terms = result.terms[:, self._idx]
+        terms = result.terms[:, self._idx].contiguous()  # the outcome is a strided view: sum a contiguous copy
         r = self.reward_cfg
         cause = result.cause[:, self._idx]
         extra = learner_shaping(sim, full[:, self._idx], start, targets, cause, result.success.unsqueeze(-1), r)
@@ -180,7 +180,7 @@ class LearnerVecEnv(VecEnv):
         if not bool(done.any()):
             return {}
         ids = done.nonzero().squeeze(-1)
-        sums = result.term_sums[ids][:, self._idx]  # (D, k, 4)
+        sums = result.term_sums[ids][:, self._idx].contiguous()  # (D, k, 4)
         causes = result.episode_cause[ids]
         log = {f"/episode_reward/{t}": sums[..., j].reshape(-1) for j, t in enumerate(TERMS)}
         log["/metrics/success"] = result.success[ids].float()

@@ -161,8 +161,9 @@ class ForestParallelEnv(ParallelEnv):
         r = self.reward_cfg
         extra = shaping(result.cause[0], result.success[0], before, after, r.collision_penalty, r.progress_weight,
                         r.arrival_bonus)
-        rewards = (result.terms[0].sum(-1) + extra).tolist()
-        terms, causes = result.terms[0].tolist(), result.cause[0].tolist()
+        terms = result.terms[0].contiguous()  # a strided view of the outcome: sum a contiguous copy
+        rewards = (terms.sum(-1) + extra).tolist()
+        terms, causes = terms.tolist(), result.cause[0].tolist()
         terminated, truncated = bool(result.terminated[0]), bool(result.timeout[0])
         success = bool(result.success[0])
         obs = self._observations()
