@@ -14,9 +14,10 @@ does when the machine is its own. ``--plot`` saves the blocks as a scatter (matp
 ``--processes K`` runs the blocks in K fresh processes, one after another (each its own simulator, its compiled code
 loaded from inductor's disk cache), and adds each process's median and a one-way analysis of variance of the
 blocks' speeds between processes (scipy's ``f_oneway``) with the share of the variance that lies between them
-(the intraclass correlation). On this machine consecutive processes, seconds apart, differ more than the blocks within
-one, so one process's figure can be far from the next one's (the processes run one after another, so this cannot tell
-a process's own effect, such as where its memory lies, from the host's drift between them)."""
+(the intraclass correlation). On this machine consecutive processes, seconds apart, have differed more than the blocks
+within one (72% of the variance between them in one run, 6% in the next), so one process's figure can be far from the
+next one's (the processes run one after another, so this cannot tell a process's own effect, such as where its memory
+lies, from the host's drift between them)."""
 
 from __future__ import annotations
 
