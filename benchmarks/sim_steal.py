@@ -91,8 +91,9 @@ def between(groups: list[list[tuple[float, float | None]]]) -> None:
         return
     test = f_oneway(*[[r / 1e6 for r, _ in g] for g in groups])
     within = statistics.mean(statistics.variance([r / 1e6 for r, _ in g]) for g in groups)
-    spread = statistics.variance([m / 1e6 for m in (statistics.mean(r for r, _ in g) for g in groups)])
-    share = max(0.0, spread - within / size) / (max(0.0, spread - within / size) + within)
+    means = [statistics.mean(r / 1e6 for r, _ in g) for g in groups]
+    between_var = max(0.0, statistics.variance(means) - within / size)  # the spread of the means less its noise
+    share = between_var / (between_var + within)
     print(f"between processes: F = {test.statistic:.1f} (p = {test.pvalue:.1e}); share of the blocks' variance "
           f"between processes (intraclass correlation) {share:.2f}")
 

@@ -54,8 +54,7 @@ def time_sim(sim: ForestSim, repeats: int, run_seconds: float = 0.25, warmup_sec
 
     The first two calls compile (a fresh state, then one holding the inference tensors of a step); ``settle``
     seconds of sleep after them let inductor's compile workers go idle. A warm-up of ``warmup_seconds`` (at least
-    3 steps) follows, whose pace sets the steps of each timed run so that it lasts about ``run_seconds`` (a fixed
-    count of steps, as before, made runs of about 30 ms at 1024 envs once the compiled step got fast)."""
+    3 steps) follows, whose pace sets the steps of each timed run so that it lasts about ``run_seconds``."""
     acts = _actions(sim.num_envs, sim.num_uavs)
     with torch.inference_mode():
         start = time.perf_counter()

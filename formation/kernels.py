@@ -642,7 +642,7 @@ def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, wat
     state comes back as env-first views of env-last memory, so the next step's packing
     (``env_last(x).contiguous()``) copies nothing; an input in another layout (a fresh state) is copied once.
     The outcome comes back env-first too, as views of env-last memory (its fields of more than one axis, ``terms``,
-    ``cause``, ``term_sums`` and ``reached``, are not contiguous: their env-first copies cost about 15% of the step).
+    ``cause``, ``term_sums`` and ``reached``, are not contiguous: their env-first copies cost 9-15% of the step).
     A consumer that reduces over a float field's last axis takes a contiguous copy of what it selects first (a
     strided reduction may add in another order), so every sum is the one of a contiguous outcome, bit for bit.
     Packing and views are eager: inside a compiled graph each output view would cost more than the view.

@@ -137,7 +137,7 @@ def task(dcfg: DictConfig) -> None:
     if cfg.final_eval:
         final_evaluation(cfg, run_dir, policies)
     steal = host.steal_share(ticks)
-    # the wall time depends on the machine as much as on the run: on a shared virtual machine the hypervisor's share
+    # the wall time depends on the machine as much as on the run: say how much CPU time the hypervisor took
     print(f"run finished: {run_dir} ({time.time() - started:.0f} s"
           + ("" if steal is None else f"; the hypervisor took {host.steal_text(steal)} of the CPU time meanwhile")
           + ")")
