@@ -92,14 +92,22 @@ class ObsParams(NamedTuple):
 
 
 # ---------------------------------------------------------------------------------------------- layout
+_REVERSED = tuple(tuple(range(n - 1, -1, -1)) for n in range(9))
+
+
 def env_last(x: torch.Tensor) -> torch.Tensor:
     """A view with the axes reversed: (E, N, 3) -> (3, N, E), (E, T, 2) -> (2, T, E), (E, N) -> (N, E)."""
-    return x.permute(tuple(range(x.dim() - 1, -1, -1)))
+    return x.permute(_REVERSED[x.dim()])
 
 
 def env_first(x: torch.Tensor) -> torch.Tensor:
     """The inverse of :func:`env_last` (the same axis reversal), made contiguous in the env-first layout."""
-    return x.permute(tuple(range(x.dim() - 1, -1, -1))).contiguous()
+    return x.permute(_REVERSED[x.dim()]).contiguous()
+
+
+def _view(x: torch.Tensor) -> torch.Tensor:
+    """:func:`env_last` (its own inverse), skipped for one axis (a no-op there that still costs a call)."""
+    return x if x.dim() <= 1 else x.permute(_REVERSED[x.dim()])
 
 
 # ---------------------------------------------------------------------------------------------- pieces
@@ -609,20 +617,18 @@ def sim_step_t(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, w
                layouts: Layouts | None, slot0: torch.Tensor, next_episode: torch.Tensor, prm: StepParams,
                op: ObsParams, max_steps: int, reset_finished: bool = False, final_obs: bool = False
                ) -> tuple[EpisodeState, torch.Tensor, Outcome, torch.Tensor | None]:
-    """:func:`sim_step` on env-last tensors (offsets (3, N, 1), watched (N, 1)); returns env-last tensors but
-    the observations (E, N, D). This is the function the simulator compiles."""
+    """:func:`sim_step` on env-last tensors (offsets (3, N, 1), watched (N, 1)); returns env-last tensors, the
+    observations (D, N, E) too. This is the function the simulator compiles."""
     out = _physics_t(st.pos, actions, st.targets, st.trees, st.tree_idx, st.leader, st.leader_target, offsets, prm)
     new, outcome = end_episodes(st, out, watched, prm.dt, max_steps)
     final = None
     if layouts is not None:
         if final_obs:  # every env's observation before the resets: the last one of the episodes that ended
-            final = env_first(_observe_t(new.pos, new.vel, new.targets, new.trees, new.leader, offsets, op).obs)
+            final = _observe_t(new.pos, new.vel, new.targets, new.trees, new.leader, offsets, op).obs
         # the envs whose episode ended in this step, or (``reset_finished``) those that had ended before it
         new = reset_from_layouts(new, st.finished if reset_finished else outcome.done, layouts, slot0, next_episode)
     obs = _observe_t(new.pos, new.vel, new.targets, new.trees, new.leader, offsets, op)
-    # the observation is assembled from realized buffers (tree_idx is an output): writing it env-first here
-    # is cheaper than a transposing copy afterwards
-    return new._replace(tree_idx=obs.tree_idx), env_first(obs.obs), outcome, final
+    return new._replace(tree_idx=obs.tree_idx), obs.obs, outcome, final
 
 
 def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, watched: torch.Tensor,
@@ -645,13 +651,18 @@ def sim_step(st: EpisodeState, actions: torch.Tensor, offsets: torch.Tensor, wat
     ``cause``, ``term_sums`` and ``reached``, are not contiguous: their env-first copies cost 9-15% of the step).
     A consumer that reduces over a float field's last axis takes a contiguous copy of what it selects first (a
     strided reduction may add in another order), so every sum is the one of a contiguous outcome, bit for bit.
-    Packing and views are eager: inside a compiled graph each output view would cost more than the view.
+    The observations (and ``final_obs``'s) come back the same way, (E, N, D) views of (D, N, E) memory: their
+    env-first copy in the graph was 4% of the step, and a consumer that takes one UAV's rows, (E, D) with strides
+    (1, N E), hands them to a matmul as a transposed matrix without a copy. Packing and views are eager: inside a
+    compiled graph each output view would cost more than the view. ``step_t`` gets every argument by position (as
+    :class:`formation.direct.DirectCall` requires).
     """
-    packed = EpisodeState(*(env_last(x).contiguous() for x in st))
+    packed = EpisodeState(*(_view(x).contiguous() for x in st))
     new, obs, outcome, final = step_t(packed, env_last(actions).contiguous(), env_last(offsets).unsqueeze(-1),
                                       watched.unsqueeze(-1), layouts, slot0, next_episode, prm, op, max_steps,
                                       reset_finished, final_obs)
-    return EpisodeState(*(env_last(x) for x in new)), obs, Outcome(*(env_last(x) for x in outcome)), final
+    return (EpisodeState(*(_view(x) for x in new)), env_last(obs), Outcome(*(_view(x) for x in outcome)),
+            None if final is None else env_last(final))
 
 
 # ---------------------------------------------------------------------------------------------- reset layouts

@@ -15,6 +15,7 @@ import torch
 
 from formation import kernels, rng
 from formation.config import EnvConfig, RewardConfig
+from formation.direct import DirectCall
 from formation.forest import sample_layout
 from formation.kernels import ObsOut, StepParams
 from formation.patterns import formation_offsets
@@ -78,8 +79,10 @@ def step_params(env: EnvConfig, reward: RewardConfig) -> StepParams:
         velocity_tolerance=reward.velocity_tolerance)
 
 
-def compiled(fn, mode: str):
-    """``fn`` compiled by torch.compile (``on``, ``auto``) or ``fn`` itself (``off``).
+def compiled(fn, mode: str, direct: bool = False):
+    """``fn`` compiled by torch.compile (``on``, ``auto``) or ``fn`` itself (``off``); with ``direct``, compiled the
+    same way and called without TorchDynamo's per-call guards (:class:`formation.direct.DirectCall`; positional
+    arguments only).
 
     torch.compile is lazy: a backend that cannot compile fails at the first call, not here. With ``auto`` the
     returned function therefore runs the compiled code and, the first time that raises where ``fn`` itself
@@ -94,7 +97,7 @@ def compiled(fn, mode: str):
     # normal tensors of a fresh state. Beyond the default limit (8) it would silently run eager.
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     try:
-        fast = torch.compile(fn, dynamic=False)
+        fast = DirectCall(fn) if direct else torch.compile(fn, dynamic=False)
     except Exception as err:  # noqa: BLE001 - any backend failure falls back to eager
         if mode == "on":
             raise
@@ -178,7 +181,7 @@ class ForestSim:
         # one graph for dynamics + rewards, episode bookkeeping, resets and observation (reset() observes eager)
         self.compile = compile
         """The step's compile mode; the APFs the chain and the evaluation build for this simulator follow it."""
-        self._step_t = compiled(kernels.sim_step_t, compile)
+        self._step_t = compiled(kernels.sim_step_t, compile, direct=True)
         self._layouts = kernels.LayoutQueue(self.offsets, env, self.num_tree_slots, ahead=max(256, min(num_envs, 1024)),
                                             phantom=PHANTOM)
         self._pool: tuple[torch.Tensor, float] | None = None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import pytest
 import torch
 
@@ -39,6 +41,40 @@ def test_compiled_step_matches_eager(resets):
     assert dones > 0, "no episode ended: the reset path was not compared"
 
 
+class _Pair(NamedTuple):
+    a: torch.Tensor
+    b: torch.Tensor
+
+
+def _toy(pair: _Pair, x: torch.Tensor, scale: float, keep: bool):
+    """Outputs of every kind DirectCall rebuilds: a NamedTuple holding a new tensor and an input passed through,
+    a tensor twice, and None or not by a constant."""
+    a = pair.a * scale + x.sum()
+    y = (x + pair.b).relu()
+    return _Pair(a, pair.b), y, y, (y * 2 if keep else None)
+
+
+def test_direct_call_matches_eager_and_keeps_one_graph_per_constants_and_shapes():
+    from formation.direct import DirectCall
+
+    call = DirectCall(_toy)
+    gen = torch.Generator().manual_seed(0)
+    pair, x = _Pair(torch.randn(5, generator=gen), torch.randn(5, generator=gen)), torch.randn(5, generator=gen)
+    for scale, keep, n in ((2.0, True, 5), (2.0, True, 5), (3.0, True, 5), (3.0, False, 5), (3.0, False, 7)):
+        if n != len(x):
+            pair, x = _Pair(torch.randn(n, generator=gen), torch.randn(n, generator=gen)), torch.randn(n, generator=gen)
+        x = x + 1.0  # new values each call: the graph must not have kept the first call's
+        out, y, again, z = call(pair, x, scale, keep)
+        want = _toy(pair, x, scale, keep)
+        torch.testing.assert_close(out.a, want[0].a)
+        torch.testing.assert_close(y, want[1])
+        assert isinstance(out, _Pair) and out.b is pair.b and again is y
+        assert (z is None) == (not keep)
+        if keep:
+            torch.testing.assert_close(z, want[3])
+    assert len(call.graphs) == 4  # (2.0, True), (3.0, True), (3.0, False) at 5, and at 7
+
+
 def test_auto_falls_back_to_eager_when_compiled_code_fails(monkeypatch):
     from formation import sim as sim_module
 
@@ -54,6 +90,9 @@ def test_auto_falls_back_to_eager_when_compiled_code_fails(monkeypatch):
     assert torch.equal(double(torch.ones(2)), torch.full((2,), 2.0))
     with pytest.raises(RuntimeError):
         sim_module.compiled(lambda x: 2 * x, "on")(torch.ones(2))
+    direct = sim_module.compiled(lambda x: 2 * x, "auto", direct=True)
+    with pytest.warns(UserWarning, match="running eager"):
+        assert torch.equal(direct(torch.ones(2)), torch.full((2,), 2.0))
 
 
 def test_compiled_apf_matches_eager_on_the_same_states():
