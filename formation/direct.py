@@ -18,6 +18,7 @@ What it relies on, and checks when it builds a graph:
 
 from __future__ import annotations
 
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -104,6 +105,10 @@ class _Graph:
             got, _ = _flatten_out(fn(*unflatten_args(spec, tensors)))
             return tuple(got[i] for i in fresh)
 
+        # a code object of its own: TorchDynamo keeps its cache (and counts recompiles) per code object
+        flat = types.FunctionType(flat.__code__.replace(), flat.__globals__, flat.__name__, flat.__defaults__,
+                                  flat.__closure__)
+
         kept: dict = {}
 
         def backend(gm, example_inputs):
@@ -121,7 +126,8 @@ class _Graph:
             if j is None:
                 raise RuntimeError("DirectCall: a graph input is not one of the argument tensors")
             order.append(j)
-        self.order, self.graph = order, kept["fn"]
+        self.order, self.graph = order, kept.pop("fn")
+        kept.clear()  # TorchDynamo's cache keeps the backend alive: not these tensors
         direct = self.graph(*[leaves[j] for j in order])
         if len(direct) != len(fresh) or not all(a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
                                                 for a, b in zip(direct, reference, strict=True)):
