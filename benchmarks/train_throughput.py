@@ -3,7 +3,7 @@
     python benchmarks/train_throughput.py [--envs 256 1024 4096] [--iterations 6] [--threads 2] [--compile auto]
                                           [--mixed-precision off on] [--gather once rsl]
                                           [--apf compiled eager] [--distribution axis rsl]
-                                          [--malloc retain|default]
+                                          [--malloc retain|default] [--layers onednn mkl]
 
 For each num_envs and teammate kind it runs a few rsl-rl PPO iterations of one learner (24 steps per env, 5 epochs, 4
 mini-batches, [64, 64]) after one warm-up iteration, and reports the median iteration split into simulation, teammate
@@ -17,7 +17,9 @@ does, ``APF(compile=...)``) against the eager APF; ``--distribution axis rsl`` m
 uses (:class:`formation.noise.AxisGaussianDistribution`) against rsl-rl's own ``GaussianDistribution`` (the same
 policy). ``--malloc default`` leaves glibc malloc as it is; training's ``sim.retain_memory``
 (:func:`formation.host.retain_freed_memory`, the default ``retain``) keeps freed memory for reuse. It applies to the
-whole process, so compare the two in separate runs. Prints a markdown table.
+whole process, so compare the two in separate runs. ``--layers onednn mkl`` measures the actor's and critic's linear
+layers on oneDNN (``ppo.onednn``, the default: :mod:`formation.onednn`) against torch's plain layers (MKL). Prints a
+markdown table.
 """
 
 from __future__ import annotations
@@ -49,11 +51,13 @@ LEARNER = 4
 
 
 def build_stage(num_envs: int, compile_mode: str, mixed_precision: bool = False, apf: str = "compiled",
-                distribution: str = "axis") -> tuple[TrainConfig, Pilots, LearnerVecEnv, StageRunner]:
+                distribution: str = "axis", layers: str = "onednn"
+                ) -> tuple[TrainConfig, Pilots, LearnerVecEnv, StageRunner]:
     """One chain stage on CPU: UAV 4 learns, the APF flies the other 8 (``benchmarks/ppo_update.py`` uses it too)."""
     cfg = TrainConfig()
     cfg.ppo.num_envs = num_envs
     cfg.ppo.mixed_precision = mixed_precision
+    cfg.ppo.onednn = layers == "onednn"
     device = torch.device("cpu")
     n = cfg.env.num_uavs
     pilots = Pilots(n, APF(cfg.apf, cfg.env, num_envs, n, device, compile=compile_mode if apf == "compiled" else "off"))
@@ -77,8 +81,8 @@ def collect(runner: StageRunner, venv: LearnerVecEnv, steps: int) -> None:
 
 
 def measure(num_envs: int, teammates: str, iterations: int, compile_mode: str, mixed_precision: bool = False,
-            gather: str = "once", apf: str = "compiled", distribution: str = "axis") -> dict:
-    cfg, pilots, venv, runner = build_stage(num_envs, compile_mode, mixed_precision, apf, distribution)
+            gather: str = "once", apf: str = "compiled", distribution: str = "axis", layers: str = "onednn") -> dict:
+    cfg, pilots, venv, runner = build_stage(num_envs, compile_mode, mixed_precision, apf, distribution, layers)
     if gather == "rsl":
         runner.alg.storage.mini_batch_generator = MethodType(RolloutStorage.mini_batch_generator, runner.alg.storage)
     if teammates == "policies":
@@ -122,6 +126,8 @@ def main() -> None:
                         help="the policy's Gaussian: per axis (training's default) or rsl-rl's own")
     parser.add_argument("--malloc", default="retain", choices=["retain", "default"],
                         help="glibc malloc keeps freed memory (training's sim.retain_memory) or runs as it is")
+    parser.add_argument("--layers", nargs="+", default=["onednn"], choices=["onednn", "mkl"],
+                        help="the networks' linear layers on oneDNN (training's ppo.onednn) or torch's plain ones")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     retained = args.malloc == "retain" and retain_freed_memory()
@@ -129,18 +135,20 @@ def main() -> None:
           f"{args.threads} threads, compile={args.compile}, "
           f"malloc {'retains freed memory' if retained else 'default'}, "
           "1 learner + 8 teammates, 24 steps/env, 5x4 updates")
-    print("| num_envs | teammates | APF | gather | mixed precision | Gaussian | learner samples/s | sim % "
+    print("| num_envs | teammates | APF | gather | mixed precision | Gaussian | layers | learner samples/s | sim % "
           "| teammates % | learner act % | PPO update % | PPO update, s | steal |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for num_envs in args.envs:
         for teammates in ("apf", "policies"):
             apfs = args.apf if teammates == "apf" else args.apf[:1]  # frozen teammates fly no APF
-            for apf, gather, mixed, dist in itertools.product(apfs, args.gather, args.mixed_precision,
-                                                              args.distribution):
-                m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on", gather, apf, dist)
+            for apf, gather, mixed, dist, layers in itertools.product(apfs, args.gather, args.mixed_precision,
+                                                                      args.distribution, args.layers):
+                m = measure(num_envs, teammates, args.iterations, args.compile, mixed == "on", gather, apf, dist,
+                            layers)
                 share = {k: 100 * m[k] / m["total"] for k in ("sim", "teammates", "learner_other", "learn")}
                 kind = "APF" if teammates == "apf" else "8 frozen policies"
                 print(f"| {num_envs} | {kind} | {apf if teammates == 'apf' else '-'} | {gather} | {mixed} | {dist} | "
+                      f"{layers} | "
                       f"{m['samples_per_s']:,.0f} | {share['sim']:.0f} | {share['teammates']:.0f} | "
                       f"{share['learner_other']:.0f} | {share['learn']:.0f} | {m['learn']:.2f} | "
                       f"{host.steal_text(m['steal'])} |", flush=True)

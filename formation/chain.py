@@ -42,6 +42,7 @@ from formation.evaluate import run_episodes
 from formation.geodesic import Route, route_grid
 from formation.imitation import Anchor, apf_sequences, imitate
 from formation.learner_env import LearnerVecEnv
+from formation.onednn import plain_layers, use_onednn
 from formation.patterns import centre_uav, formation_offsets
 from formation.policies import (
     EnsemblePolicies,
@@ -127,6 +128,7 @@ def train_cfg_dict(ppo: PPOConfig) -> dict:
         "num_steps_per_env": ppo.num_steps_per_env,
         "save_interval": ppo.save_interval,
         "reward_scale": ppo.reward_scale,
+        "onednn": ppo.onednn and not ppo.mixed_precision,
         "logger": "tensorboard",
         "check_for_nan": True,
     }
@@ -193,18 +195,23 @@ def foreach_optimizer(optimizer: torch.optim.Optimizer) -> None:
 class StageRunner(OnPolicyRunner):
     """rsl-rl's OnPolicyRunner with atomic, code-free checkpoints, a per-iteration hook, its PPO update's
     mini-batches gathered once per update instead of once per epoch (same batches: ``gather_once_mini_batches``),
-    its Adam on torch's multi-tensor kernels (same steps: ``foreach_optimizer``), and the rewards PPO stores
-    scaled by ``train_cfg["reward_scale"]`` (its logger sees them unscaled)."""
+    its Adam on torch's multi-tensor kernels (same steps: ``foreach_optimizer``), the rewards PPO stores
+    scaled by ``train_cfg["reward_scale"]`` (its logger sees them unscaled), and with ``train_cfg["onednn"]`` its
+    actor's and critic's linear layers on oneDNN (:func:`formation.onednn.use_onednn`)."""
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str,
                  on_iteration: Callable[[int, dict], None] | None = None):
         reward_scale = train_cfg.pop("reward_scale", 1.0)
+        onednn = train_cfg.pop("onednn", False)
         with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model summaries
             super().__init__(env, train_cfg, log_dir, device)
         if reward_scale != 1.0:
             store = self.alg.process_env_step
             self.alg.process_env_step = lambda obs, rewards, dones, extras: store(obs, rewards * reward_scale, dones,
                                                                                    extras)
+        if onednn:
+            use_onednn(self.alg.actor)
+            use_onednn(self.alg.critic)
         self.alg.storage.mini_batch_generator = MethodType(gather_once_mini_batches, self.alg.storage)
         foreach_optimizer(self.alg.optimizer)
         load_alg = self.alg.load
@@ -706,9 +713,10 @@ class ChainTrainer:
         for name in ("torch.onnx", "onnx_ir", "onnxscript"):
             logging.getLogger(name).setLevel(logging.ERROR)
         for u in learners:
-            runner.export_policy_to_jit(str(staging), f"uav{u}.pt")
-            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-                runner.export_policy_to_onnx(str(staging), f"uav{u}.onnx")
+            with plain_layers(runner.alg.actor):  # TorchScript and ONNX take plain nn.Linear layers
+                runner.export_policy_to_jit(str(staging), f"uav{u}.pt")
+                with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+                    runner.export_policy_to_onnx(str(staging), f"uav{u}.onnx")
             # the ONNX graph names its external data file: move the data first, the graph last
             for path in sorted(staging.glob(f"uav{u}.*"), key=lambda p: p.suffix == ".onnx"):
                 os.replace(path, export / path.name)
@@ -804,6 +812,10 @@ class IndependentLearners:
         self.views = [_UAVView(venv, u) for u in range(venv.sim.num_uavs)]
         with contextlib.redirect_stdout(io.StringIO()):
             self.runners = [OnPolicyRunner(v, train_cfg_dict(ppo), None, str(device)) for v in self.views]
+        if ppo.onednn and not ppo.mixed_precision:
+            for runner in self.runners:
+                use_onednn(runner.alg.actor)
+                use_onednn(runner.alg.critic)
         self.logger = _RewardBuffer()
 
     def iteration(self) -> dict:

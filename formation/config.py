@@ -345,6 +345,11 @@ class PPOConfig:
     mixed_precision: bool = False
     """bfloat16 autocast in the PPO update (rsl-rl's ``use_mixed_precision``; ours): faster where the CPU has
     AMX/AVX-512 bf16, rollouts and evaluation stay float32."""
+    onednn: bool = True
+    """The actor's and critic's linear layers multiply on oneDNN instead of MKL (ours; :mod:`formation.onednn`):
+    the same network to float32 rounding, its products summed in another order, so a run differs from one with
+    ``false`` as a run on another machine would; faster where MKL is slow (this project's AMD machines). Off
+    under ``mixed_precision`` and where torch has no oneDNN."""
     num_envs: int = 1024
     """Parallel envs of the learner (ours)."""
     num_steps_per_env: int = 24

@@ -60,6 +60,9 @@ observe_escape: false
 residual_from_step: 0
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
+# the actor's and critic's linear layers on oneDNN instead of MKL, bool (ours: on; the same network to float32
+# rounding, faster on this project's AMD CPUs; false gives the runs made before 2026-12-25, third session)
+onednn: true
 # parallel envs of the learner, count (ours: 256, so a 1 M stage gets 163 updates instead of 41)
 num_envs: 256
 # rollout steps per env and iteration, count (ours)

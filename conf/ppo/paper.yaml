@@ -60,6 +60,9 @@ observe_escape: false
 residual_from_step: 0
 # bfloat16 autocast in the PPO update, bool (ours: off; on is faster on CPUs with AMX/AVX-512 bf16)
 mixed_precision: false
+# the actor's and critic's linear layers on oneDNN instead of MKL, bool (ours: on; the same network to float32
+# rounding, faster on this project's AMD CPUs; false gives the runs made before 2026-12-25, third session)
+onednn: true
 # parallel envs of the learner, count (ours)
 num_envs: 1024
 # rollout steps per env and iteration, count (ours)
