@@ -25,6 +25,10 @@ from typing import Any
 import torch
 
 _TENSOR = "tensor"
+_GRAPHS: dict = {}
+"""Every graph built in this process, by (function, argument spec, tensor shapes and dtypes): shared by all the
+DirectCalls of one function, so a new simulator (each chain stage builds its own) reuses the graphs an earlier one
+built instead of tracing and compiling again (2-3 s a graph)."""
 
 
 def _is_tensor_tuple(x: Any) -> bool:
@@ -153,8 +157,9 @@ class _Graph:
 
 
 class DirectCall:
-    """``fn`` compiled by TorchDynamo and inductor once per combination of its constant arguments and its tensors'
-    shapes and dtypes, then called as inductor's graph alone (see the module docstring). Arguments by position only."""
+    """``fn`` compiled by TorchDynamo and inductor once per process and combination of its constant arguments and its
+    tensors' shapes and dtypes, then called as inductor's graph alone (see the module docstring). Arguments by
+    position only. ``graphs`` holds the keys of the graphs this instance has called."""
 
     def __init__(self, fn: Callable):
         self.fn = fn
@@ -165,5 +170,8 @@ class DirectCall:
         key = (spec, tuple((t.shape, t.dtype) for t in leaves))
         graph = self.graphs.get(key)
         if graph is None:
-            graph = self.graphs[key] = _Graph(self.fn, args, leaves, spec)
+            graph = _GRAPHS.get((self.fn, key))
+            if graph is None:
+                graph = _GRAPHS[(self.fn, key)] = _Graph(self.fn, args, leaves, spec)
+            self.graphs[key] = graph
         return graph(leaves)

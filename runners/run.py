@@ -29,7 +29,9 @@ from runners import common  # noqa: E402
 from runners.evaluate import format_table, pilots_for, run_logged, write_results  # noqa: E402
 
 RUN_FILES = ("stages", "policies", "export", "eval", STATE_FILE, "train.jsonl", "run.json", "config.yaml")
-IGNORED_ON_RESUME = ("resume", "overwrite")
+IGNORED_ON_RESUME = ("resume", "overwrite", "ppo.onednn")
+"""Keys a resumed run may change: the two that ask for the resume, and the layers' kernels (the same network to
+float32 rounding; a run made before ``ppo.onednn`` existed resumes with either)."""
 
 
 def prepare_run_dir(run_dir: Path, cfg: TrainConfig, dcfg: DictConfig) -> None:
@@ -73,7 +75,7 @@ def _differences(a, b, prefix: str = "") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for key in sorted(set(a) | set(b)):
-            if not prefix and key in IGNORED_ON_RESUME:
+            if f"{prefix}{key}" in IGNORED_ON_RESUME:
                 continue
             out += _differences(a.get(key), b.get(key), f"{prefix}{key}.")
         return out

@@ -54,7 +54,7 @@ def _toy(pair: _Pair, x: torch.Tensor, scale: float, keep: bool):
     return _Pair(a, pair.b), y, y, (y * 2 if keep else None)
 
 
-def test_direct_call_matches_eager_and_keeps_one_graph_per_constants_and_shapes():
+def test_direct_call_matches_eager_and_keeps_one_graph_per_constants_and_shapes(monkeypatch):
     from formation.direct import DirectCall
 
     call = DirectCall(_toy)
@@ -73,6 +73,17 @@ def test_direct_call_matches_eager_and_keeps_one_graph_per_constants_and_shapes(
         if keep:
             torch.testing.assert_close(z, want[3])
     assert len(call.graphs) == 4  # (2.0, True), (3.0, True), (3.0, False) at 5, and at 7
+    # another DirectCall of the same function (a new simulator) reuses those graphs: no trace, no compile
+    import formation.direct as direct
+
+    def fail(*args):
+        raise AssertionError("a graph was built again")
+
+    monkeypatch.setattr(direct, "_Graph", fail)
+    other = DirectCall(_toy)
+    out, y, again, z = other(pair, x, 3.0, False)
+    torch.testing.assert_close(y, _toy(pair, x, 3.0, False)[1])
+    assert list(other.graphs.values()) == [call.graphs[next(reversed(call.graphs))]]
 
 
 def test_auto_falls_back_to_eager_when_compiled_code_fails(monkeypatch):

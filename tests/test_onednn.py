@@ -82,3 +82,11 @@ def test_the_runner_puts_its_networks_on_onednn_unless_told_not_to_or_in_mixed_p
     for off in (PPOConfig(onednn=False), PPOConfig(mixed_precision=True)):
         runner = StageRunner(venv, train_cfg_dict(off), None, "cpu")
         assert layer_types(runner.alg.actor)[0] == layer_types(runner.alg.critic)[0] == "Linear"
+
+
+def test_a_run_made_before_the_option_resumes_with_it_and_other_changes_are_still_refused():
+    from runners.run import _differences
+
+    saved = {"ppo": {"learning_rate": 0.001}, "resume": False, "seed": 0}
+    assert _differences(saved, {"ppo": {"learning_rate": 0.001, "onednn": True}, "resume": True, "seed": 0}) == []
+    assert _differences(saved, {"ppo": {"learning_rate": 0.002, "onednn": False}, "seed": 0}) == ["ppo.learning_rate"]
