@@ -7,12 +7,9 @@ import torch
 from torch import nn
 
 from formation import onednn
-from formation.apf import APF
 from formation.chain import StageRunner, train_cfg_dict
-from formation.config import APFConfig, EnvConfig, HeuristicConfig, PPOConfig, RewardConfig
-from formation.controllers import Pilots
-from formation.learner_env import LearnerVecEnv
-from tests.test_training import make_actor
+from formation.config import PPOConfig
+from tests.test_training import make_actor, stage_with_rollout
 
 pytestmark = pytest.mark.skipif(not onednn.available(), reason="torch without oneDNN")
 
@@ -64,18 +61,9 @@ def test_onednn_layers_give_the_plain_layers_outputs_and_gradients_and_swap_back
 
 
 def test_the_runner_puts_its_networks_on_onednn_unless_told_not_to_or_in_mixed_precision():
-    env = EnvConfig(num_uavs=3, max_steps=20)
-    pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
-    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
     ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=3, num_learning_epochs=2)
-    runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+    venv, runner = stage_with_rollout(ppo)  # the rollout ran on the oneDNN layers (inference mode)
     assert layer_types(runner.alg.actor)[0] == layer_types(runner.alg.critic)[0] == "OneDNNLinear"
-    with torch.inference_mode():
-        obs = venv.get_observations()
-        for _ in range(ppo.num_steps_per_env):
-            obs, rewards, dones, extras = venv.step(runner.alg.act(obs))
-            runner.alg.process_env_step(obs, rewards, dones, extras)
-        runner.alg.compute_returns(obs)
     before = [p.detach().clone() for p in runner.alg.actor.parameters()]
     runner.alg.update()
     assert any(not torch.equal(a, b) for a, b in zip(before, runner.alg.actor.parameters(), strict=True))

@@ -177,11 +177,11 @@ def test_shared_learners_flatten_env_major():
     torch.testing.assert_close(venv.get_observations()["policy"].view(4, 3, -1), sim.obs)
 
 
-def test_gathered_once_mini_batches_equal_rsl_rls_own_and_the_runner_uses_them():
+def stage_with_rollout(ppo: PPOConfig) -> tuple[LearnerVecEnv, StageRunner]:
+    """A 3-UAV stage (UAV 1 learns, the APF flies the others) on ``ppo.num_envs`` envs, one rollout in its storage."""
     env = EnvConfig(num_uavs=3, max_steps=20)
-    pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
-    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
-    ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=3, num_learning_epochs=2)
+    pilots = Pilots(3, APF(APFConfig(), env, ppo.num_envs, 3, torch.device("cpu"))).assign(1, None)
+    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, ppo.num_envs)
     runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
     with torch.inference_mode():
         obs = venv.get_observations()
@@ -189,6 +189,12 @@ def test_gathered_once_mini_batches_equal_rsl_rls_own_and_the_runner_uses_them()
             obs, rewards, dones, extras = venv.step(runner.alg.act(obs))
             runner.alg.process_env_step(obs, rewards, dones, extras)
         runner.alg.compute_returns(obs)
+    return venv, runner
+
+
+def test_gathered_once_mini_batches_equal_rsl_rls_own_and_the_runner_uses_them():
+    ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=3, num_learning_epochs=2)
+    venv, runner = stage_with_rollout(ppo)
     storage = runner.alg.storage
     assert storage.mini_batch_generator.__func__ is gather_once_mini_batches
     torch.manual_seed(3)
@@ -211,19 +217,10 @@ def test_gathered_once_mini_batches_equal_rsl_rls_own_and_the_runner_uses_them()
 
 
 def test_the_runners_multi_tensor_adam_steps_as_rsl_rls_own_and_survives_a_load(tmp_path):
-    env = EnvConfig(num_uavs=3, max_steps=20)
-    pilots = Pilots(3, APF(APFConfig(), env, 16, 3, torch.device("cpu"))).assign(1, None)
-    venv = LearnerVecEnv(env, RewardConfig(), HeuristicConfig(), pilots, 16)
     ppo = PPOConfig(num_envs=16, num_steps_per_env=6, num_mini_batches=3, num_learning_epochs=2)
-    runner = StageRunner(venv, train_cfg_dict(ppo), None, "cpu")
+    _, runner = stage_with_rollout(ppo)
     alg = runner.alg
     assert all(group["foreach"] for group in alg.optimizer.param_groups)
-    with torch.inference_mode():
-        obs = venv.get_observations()
-        for _ in range(ppo.num_steps_per_env):
-            obs, rewards, dones, extras = venv.step(alg.act(obs))
-            alg.process_env_step(obs, rewards, dones, extras)
-        alg.compute_returns(obs)
     start = {k: v.clone() for k, v in alg.actor.state_dict().items()}
     start_critic = {k: v.clone() for k, v in alg.critic.state_dict().items()}
     lr = alg.learning_rate
