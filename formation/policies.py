@@ -230,9 +230,10 @@ class FrozenPolicies:
         self.activation = _ACTIVATIONS[stack[0]["activation"]]
         self.observe = observe
         self.obs_dim = policy_obs_dim(stack[0])
-        self.weights = [torch.stack([p["weights"][i] for p in stack]).transpose(1, 2).contiguous().to(device)
+        # the layers run on transposed activations (P, features, B): W (P, out, in) times x^T, biases (P, out, 1)
+        self.weights = [torch.stack([p["weights"][i] for p in stack]).contiguous().to(device)
                         for i in range(len(stack[0]["weights"]))]
-        self.biases = [torch.stack([p["biases"][i] for p in stack]).unsqueeze(1).to(device)
+        self.biases = [torch.stack([p["biases"][i] for p in stack]).unsqueeze(-1).to(device)
                        for i in range(len(stack[0]["biases"]))]
         self.mean = torch.stack([p["obs_mean"] for p in stack]).unsqueeze(1).to(device)
         self.scale = 1.0 / (torch.stack([p["obs_std"] for p in stack]).unsqueeze(1).to(device)
@@ -248,7 +249,15 @@ class FrozenPolicies:
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Mean actions (P, B, 3) of the P policies from their observations (P, B, obs_dim); recurrent
-        policies advance their hidden state one step."""
+        policies advance their hidden state one step.
+
+        The MLP layers multiply the transposed activations, ``W x^T`` per policy in one ``baddbmm``, which MKL runs
+        faster than ``x W^T`` for these shapes, the 3-wide output layer most (``benchmarks/frozen_step.py``: a step
+        of 8 teammates at 1024 envs took 0.81-0.94 of the time in four runs, 1.25 against 1.55 ms in the first;
+        4.73 against 5.54 ms at 4096). The envs are padded to a
+        multiple of 4, without which a policy's sums changed with its place among the policies of the product. On this
+        project's AMD CPU (MKL in torch 2.13) the actions equal those of ``x W^T`` bit for bit from 12 envs on
+        (tested up to 4096) and to float32 rounding below. The result is a transposed view."""
         x = (obs - self.mean) * self.scale
         if self.gru is not None:
             g = self.gru
@@ -259,12 +268,15 @@ class FrozenPolicies:
             r, z = torch.sigmoid(i_r + h_r), torch.sigmoid(i_z + h_z)
             n = torch.tanh(i_n + r * h_n)
             x = self.hidden = torch.lerp(n, self.hidden, z)  # (1 - z) * n + z * h, as torch's GRU
-        last = len(self.weights) - 1
+        last, batch = len(self.weights) - 1, x.shape[1]
+        x = x.transpose(1, 2)
+        if batch % 4:  # else MKL's sums for a policy depend on its place in the product: pad the envs
+            x = F.pad(x, (0, -batch % 4))
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            x = torch.baddbmm(b, x, w)
+            x = torch.baddbmm(b, w, x)
             if i < last:
                 x = self.activation(x)
-        return x
+        return x[..., :batch].transpose(1, 2)
 
     def observations(self, sim: ForestSim) -> torch.Tensor:
         """The observations (U, E, obs_dim) of the UAVs these policies fly, UAV-major."""

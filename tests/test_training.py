@@ -58,6 +58,21 @@ def test_frozen_policies_in_one_batched_call_equal_each_policy_alone():
         torch.testing.assert_close(alone, rsl, atol=1e-5, rtol=1e-5)
 
 
+def test_a_frozen_policys_actions_do_not_depend_on_its_place_in_the_batched_call():
+    """The products (``W x^T``) run on envs padded to a multiple of 4: a policy's actions are the same bits wherever
+    it stands among the stacked policies, at any number of envs (an ensemble of a run with itself flies as the run
+    alone)."""
+    torch.manual_seed(3)
+    policies = {u: policy_from_actor(make_actor(33, normalize=(u % 2 == 0)), "relu") for u in range(9)}
+    alone = FrozenPolicies(policies, "cpu")
+    twice = FrozenPolicies({u: policies[u % 9] for u in range(18)}, "cpu")  # as an ensemble of a run with itself
+    for envs in (1, 5, 50, 101, 1024):
+        obs = torch.randn(9, envs, 33) * 2
+        with torch.inference_mode():
+            one, two = alone.forward(obs), twice.forward(obs.repeat(2, 1, 1))
+        assert torch.equal(one, two[:9]) and torch.equal(one, two[9:]), envs
+
+
 def test_recurrent_frozen_policies_keep_a_hidden_state_per_env_and_forget_it_on_reset(tmp_path):
     torch.manual_seed(1)
     actors = [make_actor(33, normalize=(i == 0), rnn_hidden_dim=16) for i in range(3)]
