@@ -182,6 +182,12 @@ def gather_once_mini_batches(storage: RolloutStorage, num_mini_batches: int, num
             yield RolloutStorage.Batch(**batch)
 
 
+def networks_on_onednn(alg) -> None:
+    """The actor's and critic's linear layers of rsl-rl's PPO ``alg`` on oneDNN (``ppo.onednn``)."""
+    use_onednn(alg.actor)
+    use_onednn(alg.critic)
+
+
 def foreach_optimizer(optimizer: torch.optim.Optimizer) -> None:
     """Have ``optimizer`` (rsl-rl's Adam) step all its parameters with torch's multi-tensor kernels.
 
@@ -210,8 +216,7 @@ class StageRunner(OnPolicyRunner):
             self.alg.process_env_step = lambda obs, rewards, dones, extras: store(obs, rewards * reward_scale, dones,
                                                                                    extras)
         if onednn:
-            use_onednn(self.alg.actor)
-            use_onednn(self.alg.critic)
+            networks_on_onednn(self.alg)
         self.alg.storage.mini_batch_generator = MethodType(gather_once_mini_batches, self.alg.storage)
         foreach_optimizer(self.alg.optimizer)
         load_alg = self.alg.load
@@ -812,10 +817,9 @@ class IndependentLearners:
         self.views = [_UAVView(venv, u) for u in range(venv.sim.num_uavs)]
         with contextlib.redirect_stdout(io.StringIO()):
             self.runners = [OnPolicyRunner(v, train_cfg_dict(ppo), None, str(device)) for v in self.views]
-        if ppo.onednn and not ppo.mixed_precision:
+        if train_cfg_dict(ppo)["onednn"]:
             for runner in self.runners:
-                use_onednn(runner.alg.actor)
-                use_onednn(runner.alg.critic)
+                networks_on_onednn(runner.alg)
         self.logger = _RewardBuffer()
 
     def iteration(self) -> dict:
