@@ -17,7 +17,7 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadfile  # two workers, each test file on one (tests/conftest.py)
 
 lint: $(STAMP)  # the project's code is not in ruff format's layout (hand-wrapped at 120); lint is the check
 	$(BIN)/ruff check .
