@@ -199,3 +199,29 @@ def test_enough_states_were_checked():
     assert EXAMPLES * ENVS >= 10_000
     if STATES_CHECKED[0]:
         assert STATES_CHECKED[0] >= 10_000
+
+
+def test_eager_tree_clearance_over_all_candidates_equals_the_loop_the_compiler_traces():
+    """Run eagerly, the tree clearances take every candidate in one op; traced for the compiler, one candidate at a
+    time (``torch.compiler.is_compiling``). Both must give the same floats, NaN where the other has NaN."""
+    from unittest import mock
+
+    from formation import kernels
+
+    g = torch.Generator().manual_seed(0)
+    for case in range(60):
+        e, n, k = (int(torch.randint(1, hi, (1,), generator=g)) for hi in (200, 10, 41))
+        p0 = torch.randn(3, n, e, generator=g) * 3
+        p1 = p0 + torch.randn(3, n, e, generator=g) * 0.2
+        if case % 5 == 0:
+            p0[0, 0, 0] = float("nan")
+        shared = case % 2 == 0  # every tree for every UAV (N = 1, broadcast) or candidates per UAV
+        cx, cy = (torch.randn(k, 1 if shared else n, e, generator=g) * 3 for _ in range(2))
+        fractions = [0.0, 0.25, 0.5, 0.75, 1.0][: 1 + case % 5]
+        eager = kernels._tree_clearances(p0, p1, cx, cy, fractions, 0.2, 5.0)
+        with mock.patch("torch.compiler.is_compiling", return_value=True):
+            traced = kernels._tree_clearances(p0, p1, cx, cy, fractions, 0.2, 5.0)
+        assert len(eager) == len(traced) == len(fractions)
+        for a, b in zip(eager, traced, strict=True):
+            assert torch.equal(a.isnan(), b.isnan())
+            assert torch.equal(a.nan_to_num(-7.0), b.nan_to_num(-7.0)), f"case {case}"
