@@ -235,16 +235,14 @@ def _tree_clearances(p0: torch.Tensor, p1: torch.Tensor, cx: torch.Tensor, cy: t
     bx, by = p1[0] - p0[0], p1[1] - p0[1]
     bb = bx * bx + by * by
     best: list[torch.Tensor] = []
-    if not torch.compiler.is_compiling() and cx.shape[0] > 0:
-        ax, ay = p0[0] - cx, p0[1] - cy
+    at_once = not torch.compiler.is_compiling() and cx.shape[0] > 0
+    for cxk, cyk in [(cx, cy)] if at_once else zip(cx.unbind(0), cy.unbind(0), strict=True):
+        ax, ay = p0[0] - cxk, p0[1] - cyk
         aa, ab = ax * ax + ay * ay, ax * bx + ay * by
-        best = [(aa + s * (2.0 * ab + s * bb)).amin(0) for s in fractions]
-    else:
-        for cxk, cyk in zip(cx.unbind(0), cy.unbind(0), strict=True):
-            ax, ay = p0[0] - cxk, p0[1] - cyk
-            aa, ab = ax * ax + ay * ay, ax * bx + ay * by
-            d2 = [aa + s * (2.0 * ab + s * bb) for s in fractions]
-            best = d2 if not best else [torch.minimum(b, d) for b, d in zip(best, d2, strict=True)]
+        d2 = [aa + s * (2.0 * ab + s * bb) for s in fractions]
+        if at_once:
+            d2 = [d.amin(0) for d in d2]
+        best = d2 if not best else [torch.minimum(b, d) for b, d in zip(best, d2, strict=True)]
     dz = p1[2] - p0[2]
     return [torch.where(p0[2] + s * dz > tree_height, BIG, d2.clamp(min=0.0).sqrt() - tree_radius)
             for s, d2 in zip(fractions, best, strict=True)]
